@@ -1,0 +1,1 @@
+"""Demonstration tooling: collect, inspect, replay, convert."""

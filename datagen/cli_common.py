@@ -1,0 +1,35 @@
+"""Shared command-line plumbing: clear errors instead of tracebacks for problems the user can fix."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable
+
+from stamp_ms.errors import StampError
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+def fraction(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {v}")
+    return v
+
+
+def run_main(main: Callable[[], int]) -> None:
+    """Run a CLI main: StampError -> message and exit 2; Ctrl-C -> exit 130."""
+    try:
+        sys.exit(main())
+    except StampError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

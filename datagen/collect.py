@@ -1,0 +1,136 @@
+"""Collect expert demonstrations with point clouds into one HDF5 file.
+
+  python datagen/collect.py --suite metaworld --task assembly --episodes 10 --out data/metaworld/assembly.h5
+
+Resumable: a killed run leaves complete files only; the same command again
+adds just the missing episodes. An existing file made with other settings is
+refused, never overwritten. Format: docs/dataset-format.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from datagen.cli_common import fraction, positive_int, run_main
+from datagen.collection import CollectConfig, PartsDir, collect
+from envs import SUITES, ObsConfig, suite_class
+from stamp_ms.errors import StampError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="datagen/collect.py",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        epilog="Episodes run for exactly --max-steps steps and are kept only if the task's success flag became true. "
+        "Suite defaults for camera and crop box: see docs/dataset-format.md.",
+    )
+    p.add_argument("--suite", choices=sorted(SUITES), default="metaworld", help="simulator suite")
+    p.add_argument("--task", help="task name, e.g. assembly or assembly-v3 (see --list-tasks)")
+    p.add_argument("--episodes", type=positive_int, help="successful episodes to keep")
+    p.add_argument("--out", type=Path, help="output .h5 file (parent folders are created)")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel simulator processes")
+    p.add_argument("--max-steps", type=positive_int, default=200, help="steps per episode (DP3's convention: 200)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; episode j uses a variation derived from (seed, j)")
+    p.add_argument("--max-attempts", type=positive_int, default=None, help="give up after this many attempts (default 3*episodes+10)")
+    p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
+    g = p.add_argument_group("observation (defaults depend on the suite)")
+    g.add_argument("--camera", help="camera name (metaworld default: corner2)")
+    g.add_argument("--width", type=positive_int, help="depth image width (default 128)")
+    g.add_argument("--height", type=positive_int, help="depth image height (default 128)")
+    g.add_argument("--num-points", type=positive_int, help="points per cloud after farthest-point sampling (default 1024)")
+    g.add_argument("--crop-low", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box low corner, world frame (m)")
+    g.add_argument("--crop-high", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box high corner, world frame (m)")
+    g.add_argument("--rgb", action="store_true", help="also store point colours (obs/point_rgb)")
+    p.add_argument("--list-tasks", action="store_true", help="print the suite's task names and exit")
+    return p
+
+
+def obs_config_from_args(suite: str, args: argparse.Namespace) -> ObsConfig:
+    d = suite_class(suite).default_obs_config()
+    overrides = {
+        "camera": args.camera,
+        "width": args.width,
+        "height": args.height,
+        "num_points": args.num_points,
+        "crop_low": tuple(args.crop_low) if args.crop_low else None,
+        "crop_high": tuple(args.crop_high) if args.crop_high else None,
+    }
+    kwargs = {**d.__dict__, **{k: v for k, v in overrides.items() if v is not None}, "rgb": args.rgb or d.rgb}
+    try:
+        return ObsConfig(**kwargs)
+    except ValueError as e:
+        raise StampError(str(e)) from e
+
+
+def check_output_path(out: Path) -> None:
+    if out.suffix not in (".h5", ".hdf5"):
+        raise StampError(f"--out {out} should end in .h5 or .hdf5")
+    if out.is_dir():
+        raise StampError(f"--out {out} is a directory; give a file name such as {out / 'demos.h5'}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise StampError(f"cannot create the output folder {out.parent}: {e.strerror}. Choose a writable --out.") from e
+    if not os.access(out.parent, os.W_OK):
+        raise StampError(f"the output folder {out.parent} is not writable. Choose a writable --out.")
+    if out.exists() and not os.access(out, os.R_OK):
+        raise StampError(f"{out} exists but cannot be read, so it cannot be checked or resumed.")
+
+
+def main() -> int:
+    parser = build_parser()
+    args = parser.parse_args()
+    cls = suite_class(args.suite)
+    if args.list_tasks:
+        print("\n".join(cls.task_names()))
+        return 0
+    for name in ("task", "episodes", "out"):
+        if getattr(args, name) is None:
+            parser.error(f"--{name} is required (see --help)")
+    task = cls.canonical_task(args.task)
+    cfg = CollectConfig(suite=args.suite, task=task, obs=obs_config_from_args(args.suite, args), max_steps=args.max_steps, seed=args.seed)
+    check_output_path(args.out)
+
+    bars: list[tqdm] = []  # created on the first report, so a run with nothing to do prints no bar
+
+    def progress(kept: int, tried: int, wanted: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=wanted, desc=task, unit="ep", dynamic_ncols=True))
+        bars[0].n = min(kept, wanted)
+        bars[0].set_postfix_str(f"kept {kept} / tried {tried}")
+
+    command = shlex.join([sys.executable, *sys.argv])
+    try:
+        s = collect(
+            cfg, args.out, args.episodes, workers=args.workers, max_attempts=args.max_attempts,
+            valid_fraction=args.valid_fraction, command=command, progress=progress,
+        )
+    except KeyboardInterrupt:
+        parts = PartsDir(args.out).root
+        print(f"\ninterrupted: finished episodes are kept in {parts}; run the same command again to resume.", file=sys.stderr)
+        return 130
+    finally:
+        for bar in bars:
+            bar.close()
+    if s.new_attempts == 0:
+        print(f"{s.out} already holds {s.kept} episodes (>= {args.episodes} requested) with these settings; nothing to do.")
+        return 0
+    rate = s.steps / s.seconds if s.seconds else 0.0
+    size_mb = Path(s.out).stat().st_size / 1e6
+    print(
+        f"kept {s.kept} / tried {s.tried} episodes ({100.0 * s.kept / s.tried:.0f}% expert success) of {args.suite}/{task}; "
+        f"{s.new_attempts} new attempts in {s.seconds:.1f} s ({rate:.0f} env steps/s); "
+        f"frames with padded clouds: {s.padded_frames}; wrote {s.out} ({size_mb:.1f} MB)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(main)

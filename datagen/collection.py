@@ -1,0 +1,419 @@
+"""Resumable, parallel collection of expert episodes into one HDF5 file.
+
+Every attempt (episode index j, seed from `episode_seed(seed, j)`) is written
+as its own small file under `OUT.parts/` (temporary name, then renamed), or
+marked failed. The output file is assembled from those only when enough
+successes exist, under a temporary name that is renamed into place. So a run
+killed at any moment leaves complete files only, and running the same command
+again skips every attempt already done. The kept episodes are the first K
+successes in attempt order, whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Callable
+
+import h5py
+import numpy as np
+
+from envs import ObsConfig, PointCloudEnv, make_env
+from envs.seeding import episode_seed
+from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, write_dataset, write_episode
+from stamp_ms.errors import DatasetError, StampError
+
+PACKAGES = ("stamp-ms", "numpy", "torch", "open3d", "h5py", "gymnasium", "mujoco", "metaworld", "gymnasium-robotics", "mani-skill", "sapien")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Everything that decides what an episode looks like; stored in the file and checked on resume."""
+
+    suite: str
+    task: str
+    obs: ObsConfig
+    max_steps: int = 200
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["obs"]["crop_low"] = list(self.obs.crop_low)
+        d["obs"]["crop_high"] = list(self.obs.crop_high)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "CollectConfig":
+        return cls(suite=d["suite"], task=d["task"], obs=ObsConfig(**d["obs"]), max_steps=d["max_steps"], seed=d["seed"])
+
+
+def config_differences(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
+    """Human-readable list of fields where two config dicts differ."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_differences(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}: existing {va!r} vs requested {vb!r}")
+    return out
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+# ---- one episode ----------------------------------------------------------
+
+
+@dataclass
+class AttemptResult:
+    attempt: int
+    success: bool
+    steps: int
+    padded_frames: int
+    seconds: float
+
+
+def run_expert_episode(env: PointCloudEnv, cfg: CollectConfig, attempt: int) -> Episode:
+    """Roll the suite's expert for exactly `max_steps` steps from the variation of `attempt`."""
+    seed = episode_seed(cfg.seed, attempt)
+    obs = env.reset(seed)
+    record = env.episode_record()
+    keys = [k for k in obs if k != "num_padded"]
+    frames: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    actions, rewards, states, padded = [], [], [], []
+    success_step = -1
+    for t in range(cfg.max_steps):
+        for k in keys:
+            frames[k].append(obs[k])
+        padded.append(int(obs["num_padded"]))
+        states.append(env.get_sim_state())
+        action = env.expert_action(obs)
+        result = env.step(action)
+        actions.append(action)
+        rewards.append(result.reward)
+        if result.success and success_step < 0:
+            success_step = t
+        obs = result.obs
+    dones = np.zeros(cfg.max_steps, dtype=np.uint8)
+    dones[-1] = 1
+    padded_arr = np.asarray(padded)
+    return Episode(
+        actions=np.asarray(actions, dtype=np.float32),
+        rewards=np.asarray(rewards, dtype=np.float32),
+        dones=dones,
+        states=np.asarray(states),
+        obs={k: np.stack(v) for k, v in frames.items()},
+        attrs={
+            "attempt": attempt,
+            "seed": seed,
+            "success": success_step >= 0,
+            "success_step": success_step,
+            "expert": env.expert_name,
+            "episode_record": record,
+            "padded_frames": int((padded_arr > 0).sum()),
+            "max_padded_points": int(padded_arr.max()),
+        },
+    )
+
+
+# ---- the parts directory --------------------------------------------------
+
+
+class PartsDir:
+    """`OUT.parts/`: settings.json, attempt_XXXXXX.h5 (successes) and attempt_XXXXXX.failed (failures)."""
+
+    def __init__(self, out: Path) -> None:
+        self.root = out.with_name(out.name + ".parts")
+
+    def exists(self) -> bool:
+        return self.root.is_dir()
+
+    def open(self, settings: dict[str, Any]) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        for stale in self.root.glob(".tmp-*"):  # leftovers of a killed write
+            stale.unlink()
+        meta = self.root / "settings.json"
+        if meta.exists():
+            old = json.loads(meta.read_text())
+            diffs = config_differences(old, settings)
+            if diffs:
+                raise DatasetError(
+                    f"{self.root} holds a resumable collection made with other settings:\n  "
+                    + "\n  ".join(diffs)
+                    + f"\nRun the original command to finish it, choose another --out, or delete {self.root}."
+                )
+        else:
+            _atomic_write_text(meta, json.dumps(settings, indent=2))
+
+    def success_path(self, attempt: int) -> Path:
+        return self.root / f"attempt_{attempt:06d}.h5"
+
+    def failed_path(self, attempt: int) -> Path:
+        return self.root / f"attempt_{attempt:06d}.failed"
+
+    def done(self) -> dict[int, bool]:
+        out: dict[int, bool] = {}
+        for p in self.root.glob("attempt_*"):
+            j = int(p.name.split("_")[1].split(".")[0])
+            out[j] = p.suffix == ".h5"
+        return out
+
+    def save(self, ep: Episode) -> None:
+        j = int(ep.attrs["attempt"])
+        if ep.attrs["success"]:
+            tmp = self.root / f".tmp-{j:06d}-{os.getpid()}.h5"
+            with h5py.File(tmp, "w") as f:
+                write_episode(f.create_group("demo"), ep)
+            os.replace(tmp, self.success_path(j))
+        else:
+            _atomic_write_text(self.failed_path(j), json.dumps({"attempt": j, "seed": ep.attrs["seed"]}))
+
+    def remove(self) -> None:
+        shutil.rmtree(self.root)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# ---- workers --------------------------------------------------------------
+
+_worker_env: PointCloudEnv | None = None
+_worker_cfg: CollectConfig | None = None
+_worker_parts: PartsDir | None = None
+
+
+def _init_worker(cfg: CollectConfig, out: str) -> None:
+    global _worker_env, _worker_cfg, _worker_parts
+    _worker_cfg = cfg
+    _worker_parts = PartsDir(Path(out))
+    _worker_env = make_env(cfg.suite, cfg.task, cfg.obs)
+
+
+def _run_attempt(attempt: int) -> AttemptResult:
+    assert _worker_env is not None and _worker_cfg is not None and _worker_parts is not None
+    t0 = time.perf_counter()
+    ep = run_expert_episode(_worker_env, _worker_cfg, attempt)
+    _worker_parts.save(ep)
+    return AttemptResult(attempt, bool(ep.attrs["success"]), ep.num_samples, int(ep.attrs["padded_frames"]), time.perf_counter() - t0)
+
+
+def _close_worker() -> None:
+    if _worker_env is not None:
+        _worker_env.close()
+
+
+# ---- the whole run --------------------------------------------------------
+
+
+@dataclass
+class CollectSummary:
+    out: str
+    kept: int
+    tried: int
+    new_attempts: int
+    seconds: float
+    steps: int
+    padded_frames: int
+    attempts_failed: list[int] = field(default_factory=list)
+
+
+def existing_attempts(out: Path, settings: dict[str, Any]) -> dict[int, bool]:
+    """Attempts already in a finished output file; refuses a file made with other settings."""
+    if not out.exists():
+        return {}
+    with open_dataset(out) as f:
+        old = json.loads(f["data"].attrs["config"])
+        diffs = config_differences(old, settings)
+        if diffs:
+            raise DatasetError(
+                f"{out} already exists and was made with other settings:\n  "
+                + "\n  ".join(diffs)
+                + "\nIt was left untouched. Choose another --out, or delete the file to re-collect."
+            )
+        done = {int(f[f"data/{k}"].attrs["attempt"]): True for k in demo_keys(f)}
+        for j in json.loads(f["data"].attrs.get("attempts_failed", "[]")):
+            done[int(j)] = False
+    return done
+
+
+def _kept_attempts(done: dict[int, bool], episodes: int) -> list[int] | None:
+    """The first `episodes` successes, if the attempts so far form a prefix that holds them."""
+    kept = []
+    for j in range(len(done) + 1):
+        if j not in done:
+            return None
+        if done[j]:
+            kept.append(j)
+            if len(kept) == episodes:
+                return kept
+    return None
+
+
+def collect(
+    cfg: CollectConfig,
+    out: str | os.PathLike,
+    episodes: int,
+    *,
+    workers: int = 1,
+    max_attempts: int | None = None,
+    valid_fraction: float = 0.1,
+    command: str = "",
+    progress: Callable[[int, int, int], None] | None = None,
+) -> CollectSummary:
+    """Collect until `out` holds `episodes` successful demos; resumes whatever was done before."""
+    out = Path(out)
+    settings = cfg.to_dict()
+    in_file = existing_attempts(out, settings)
+    parts = PartsDir(out)
+    if _kept_attempts(in_file, episodes) is not None and not parts.exists():
+        n = sum(in_file.values())
+        return CollectSummary(str(out), n, len(in_file), 0, 0.0, 0, 0, [j for j, ok in in_file.items() if not ok])
+    parts.open(settings)
+    done = {**in_file, **parts.done()}
+    max_attempts = max_attempts or 3 * episodes + 10
+    t0 = time.perf_counter()
+    new = steps = padded = 0
+
+    def report() -> None:
+        if progress:
+            progress(sum(done.values()), len(done), episodes)
+
+    pending: dict[Future, int] = {}
+
+    def next_attempt() -> int:
+        j = 0
+        while j in done or j in pending.values():
+            j += 1
+        return j
+
+    def should_submit() -> bool:
+        # Submit while the pending attempts, even if all succeed, would not finish the prefix.
+        optimistic = {**done, **{j: True for j in pending.values()}}
+        return _kept_attempts(optimistic, episodes) is None and len(done) + len(pending) < max_attempts
+
+    report()
+    pool = None
+    if workers > 1:
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(cfg, str(out)))
+    else:
+        _init_worker(cfg, str(out))
+    try:
+        while _kept_attempts(done, episodes) is None:
+            if pool is None:
+                if not should_submit():
+                    _raise_too_many_failures(done, episodes, max_attempts, cfg)
+                results = [_run_attempt(next_attempt())]
+            else:
+                while len(pending) < workers and should_submit():
+                    j = next_attempt()
+                    pending[pool.submit(_run_attempt, j)] = j
+                if not pending:
+                    _raise_too_many_failures(done, episodes, max_attempts, cfg)
+                finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+                results = []
+                for fut in finished:
+                    del pending[fut]
+                    results.append(fut.result())
+            for r in results:
+                done[r.attempt] = r.success
+                new += 1
+                steps += r.steps
+                padded += r.padded_frames
+            report()
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        else:
+            _close_worker()
+
+    kept = _kept_attempts(done, episodes)
+    assert kept is not None
+    last = kept[-1]
+    failed = sorted(j for j, ok in done.items() if not ok and j <= last)
+    _assemble(out, parts, kept, in_file, cfg, failed, valid_fraction, command)
+    parts.remove()
+    return CollectSummary(str(out), len(kept), last + 1, new, time.perf_counter() - t0, steps, padded, failed)
+
+
+def _raise_too_many_failures(done: dict[int, bool], episodes: int, max_attempts: int, cfg: CollectConfig) -> None:
+    raise StampError(
+        f"only {sum(done.values())} of {len(done)} attempts succeeded, short of {episodes} episodes within "
+        f"--max-attempts {max_attempts}; the expert fails too often on {cfg.task} with --max-steps {cfg.max_steps}. "
+        "Raise --max-attempts or --max-steps. Finished attempts are kept; rerun the same command to resume."
+    )
+
+
+def _assemble(
+    out: Path,
+    parts: PartsDir,
+    kept: list[int],
+    in_file: dict[int, bool],
+    cfg: CollectConfig,
+    failed: list[int],
+    valid_fraction: float,
+    command: str,
+) -> None:
+    old = h5py.File(out, "r") if out.exists() else None
+    handles: list[h5py.File] = []
+    try:
+        by_attempt = {int(old[f"data/{k}"].attrs["attempt"]): old[f"data/{k}"] for k in demo_keys(old)} if old else {}
+        env = make_env(cfg.suite, cfg.task, cfg.obs)
+        try:
+            env.reset(episode_seed(cfg.seed, kept[0]))
+            camera = env.camera_pose().to_dict()
+            env_args = env.env_args()
+        finally:
+            env.close()
+
+        def sources():
+            for j in kept:
+                if j in by_attempt:
+                    yield by_attempt[j], None
+                else:
+                    h = h5py.File(parts.success_path(j), "r")
+                    handles.append(h)
+                    yield h["demo"], None
+
+        write_dataset(
+            out,
+            sources(),
+            suite=cfg.suite,
+            task=cfg.task,
+            env_args=env_args,
+            config=cfg.to_dict(),
+            extra={
+                "camera": camera,
+                "crop_box": {"low": list(cfg.obs.crop_low), "high": list(cfg.obs.crop_high)},
+                "num_points": cfg.obs.num_points,
+                "attempts_failed": failed,
+                "package_versions": package_versions(),
+                "command": command or " ".join(sys.argv),
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            },
+            valid_fraction=valid_fraction,
+            split_seed=cfg.seed,
+        )
+    finally:
+        for h in handles:
+            h.close()
+        if old is not None:
+            old.close()

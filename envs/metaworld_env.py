@@ -1,0 +1,156 @@
+"""MetaWorld v3 (all 50 tasks) with point-cloud observations and scripted experts.
+
+An episode's variation is MetaWorld's `rand_vec` (initial object and goal
+positions). We draw it from the episode seed inside the task's own
+`_random_reset_space`, so every seed is a new variation (not one of MT1's 50
+fixed ones), and set it through MetaWorld's public `set_task`.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import warnings
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+import gymnasium as gym  # noqa: E402
+import metaworld  # noqa: E402,F401  (registers Meta-World/* ids)
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
+from metaworld.policies import ENV_POLICY_MAP  # noqa: E402
+
+from envs.base import ObsConfig, PointCloudEnv, StepResult  # noqa: E402
+from envs.mujoco_camera import MujocoDepthCamera  # noqa: E402
+from envs.registry import register_suite  # noqa: E402
+from stamp_ms.pointcloud import CameraPose  # noqa: E402
+
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+# Upstream noise that says nothing about our data: MetaWorld's observation space has
+# zero-width boxes, and its scripted policies warn about gains we clip anyway.
+warnings.filterwarnings("ignore", message=".*Box observation space maximum and minimum values are equal.*")
+warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high.*")
+
+# The table top is z = 0; the robot stands at y < 0.2 and the floor far below.
+# This box keeps the table surface under the workspace, the objects and the gripper,
+# and drops the floor, the robot's base and the walls behind.
+METAWORLD_CROP_LOW = (-0.65, 0.25, -0.02)
+METAWORLD_CROP_HIGH = (0.65, 1.05, 0.70)
+
+
+@register_suite("metaworld")
+class MetaWorldEnv(PointCloudEnv):
+    action_dim = 4
+
+    def __init__(self, task: str, obs_config: ObsConfig) -> None:
+        super().__init__(task, obs_config)
+        self._env = gym.make("Meta-World/MT1", env_name=task, seed=0, disable_env_checker=True)
+        self._env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+        self._sim = self._env.unwrapped
+        self._task_template = pickle.loads(self._env.get_wrapper_attr("tasks")[0].data)
+        self._camera = MujocoDepthCamera(self._sim.model, obs_config)
+        self._expert = ENV_POLICY_MAP[task]()
+        self._last_state_obs: np.ndarray | None = None
+        self._record: dict[str, Any] = {}
+
+    # ---- catalogue ------------------------------------------------------
+    @classmethod
+    def task_names(cls) -> list[str]:
+        return sorted(ALL_V3_ENVIRONMENTS)
+
+    @classmethod
+    def default_obs_config(cls) -> ObsConfig:
+        return ObsConfig(camera="corner2", crop_low=METAWORLD_CROP_LOW, crop_high=METAWORLD_CROP_HIGH)
+
+    @property
+    def expert_name(self) -> str:
+        return f"metaworld.policies.{type(self._expert).__name__}"
+
+    # ---- episodes -------------------------------------------------------
+    def _set_variation(self, rand_vec: np.ndarray) -> None:
+        data = dict(self._task_template, rand_vec=np.asarray(rand_vec, dtype=np.float64))
+        self._sim.set_task(metaworld.Task(env_name=self.task, data=pickle.dumps(data)))
+
+    def reset(self, episode_seed: int) -> dict[str, np.ndarray]:
+        space = self._sim._random_reset_space
+        rand_vec = np.random.default_rng(episode_seed).uniform(space.low, space.high)
+        self._record = {"episode_seed": int(episode_seed), "rand_vec": rand_vec.tolist()}
+        self._set_variation(rand_vec)
+        state_obs, _ = self._env.reset(seed=int(episode_seed))
+        return self._observe(state_obs)
+
+    def reset_to(self, record: dict[str, Any], initial_state: np.ndarray) -> dict[str, np.ndarray]:
+        self._record = dict(record)
+        self._set_variation(np.asarray(record["rand_vec"]))
+        self._env.reset(seed=int(record["episode_seed"]))
+        self.set_sim_state(initial_state)
+        # MetaWorld stacks the previous state into its observation; start it from this state.
+        self._sim._prev_obs = self._sim._get_curr_obs_combined_no_goal()
+        return self._observe(self._sim._get_obs())
+
+    def episode_record(self) -> dict[str, Any]:
+        return dict(self._record)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        state_obs, reward, _terminated, _truncated, info = self._env.step(np.asarray(action, dtype=np.float64))
+        return StepResult(self._observe(state_obs), float(reward), bool(info.get("success", 0.0)), info)
+
+    def expert_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return np.clip(self._expert.get_action(self._last_state_obs), -1.0, 1.0).astype(np.float32)
+
+    # ---- observation ----------------------------------------------------
+    def _agent_pos(self) -> np.ndarray:
+        d = self._sim.data
+        return np.concatenate(
+            [self._sim.get_endeff_pos(), d.body("rightclaw").xpos, d.body("leftclaw").xpos]
+        ).astype(np.float32)
+
+    def _observe(self, state_obs: np.ndarray) -> dict[str, np.ndarray]:
+        self._last_state_obs = np.asarray(state_obs, dtype=np.float64)
+        cloud = self._camera.cloud(self._sim.data)
+        obs = {
+            "point_cloud": cloud.points,
+            "agent_pos": self._agent_pos(),
+            "full_state": self._last_state_obs.astype(np.float32),
+            "num_padded": np.int32(cloud.num_padded),
+        }
+        if cloud.rgb is not None:
+            obs["point_rgb"] = cloud.rgb
+        return obs
+
+    def world_points(self) -> np.ndarray:
+        """The uncropped back-projected cloud of the current state (for checks and pictures)."""
+        return self._camera.world_points(self._sim.data)[0]
+
+    # ---- simulator state ------------------------------------------------
+    def get_sim_state(self) -> np.ndarray:
+        m, d = self._sim.model, self._sim.data
+        out = np.empty(mujoco.mj_stateSize(m, _STATE_SPEC), dtype=np.float64)
+        mujoco.mj_getState(m, d, out, _STATE_SPEC)
+        return out
+
+    def set_sim_state(self, state: np.ndarray) -> None:
+        m, d = self._sim.model, self._sim.data
+        mujoco.mj_setState(m, d, np.asarray(state, dtype=np.float64), _STATE_SPEC)
+        mujoco.mj_forward(m, d)
+
+    def body_position(self, name: str) -> np.ndarray:
+        return self._sim.data.body(name).xpos.copy()
+
+    def camera_pose(self) -> CameraPose:
+        return self._camera.pose(self._sim.data)
+
+    def env_args(self) -> dict[str, Any]:
+        return {
+            "env_name": self.task,
+            "type": "metaworld",
+            "env_kwargs": {"id": "Meta-World/MT1", "env_name": self.task, "mujoco_state_spec": "mjSTATE_INTEGRATION"},
+        }
+
+    def close(self) -> None:
+        self._camera.close()
+        self._env.close()

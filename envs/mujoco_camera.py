@@ -1,0 +1,67 @@
+"""Depth (and colour) from a named MuJoCo camera, turned into a workspace point cloud.
+
+Each environment owns its own `mujoco.Renderer`: gymnasium's shared renderer
+corrupts frames when several environments live in one process (MetaWorld
+#448). `mujoco.Renderer` already returns linear depth in metres along the
+optical axis, so no z-buffer conversion is needed here.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from envs.base import ObsConfig
+from stamp_ms.errors import StampError
+from stamp_ms.pointcloud import CameraPose, CropBox, SampledCloud, depth_to_world_points, make_cloud
+
+
+class MujocoDepthCamera:
+    def __init__(self, model: mujoco.MjModel, config: ObsConfig) -> None:
+        self.config = config
+        self.cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, config.camera)
+        if self.cam_id < 0:
+            names = [model.camera(i).name for i in range(model.ncam)]
+            raise StampError(f"camera {config.camera!r} is not in this model; cameras: {', '.join(names)}")
+        self.model = model
+        self.fovy = float(model.cam_fovy[self.cam_id])
+        self.box = CropBox(config.crop_low, config.crop_high)
+        self._renderer = mujoco.Renderer(model, config.height, config.width)
+
+    def pose(self, data: mujoco.MjData) -> CameraPose:
+        return CameraPose(
+            name=self.config.camera,
+            width=self.config.width,
+            height=self.config.height,
+            fovy_deg=self.fovy,
+            position=tuple(float(v) for v in data.cam_xpos[self.cam_id]),
+            rotation=tuple(tuple(float(v) for v in row) for row in data.cam_xmat[self.cam_id].reshape(3, 3)),
+        )
+
+    def render_depth(self, data: mujoco.MjData) -> np.ndarray:
+        r = self._renderer
+        r.enable_depth_rendering()
+        r.update_scene(data, camera=self.cam_id)
+        depth = r.render().copy()
+        r.disable_depth_rendering()
+        return depth
+
+    def render_rgb(self, data: mujoco.MjData) -> np.ndarray:
+        r = self._renderer
+        r.update_scene(data, camera=self.cam_id)
+        return r.render().copy()
+
+    def world_points(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray | None]:
+        """All pixels as world points (uncropped), with colours when the config asks for them."""
+        pts = depth_to_world_points(self.render_depth(data), self.pose(data))
+        rgb = self.render_rgb(data).reshape(-1, 3) if self.config.rgb else None
+        return pts, rgb
+
+    def cloud(self, data: mujoco.MjData) -> SampledCloud:
+        pts, rgb = self.world_points(data)
+        return make_cloud(pts, self.box, self.config.num_points, rgb)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
