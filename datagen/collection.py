@@ -126,6 +126,8 @@ def run_expert_episode(env: PointCloudEnv, cfg: CollectConfig, attempt: int) -> 
             "success_step": success_step,
             "expert": env.expert_name,
             "episode_record": record,
+            "camera": env.camera_pose().to_dict(),
+            "env_args": env.env_args(),
             "padded_frames": int((padded_arr > 0).sum()),
             "max_padded_points": int(padded_arr.max()),
         },
@@ -349,7 +351,7 @@ def collect(
     assert kept is not None
     last = kept[-1]
     failed = sorted(j for j, ok in done.items() if not ok and j <= last)
-    _assemble(out, parts, kept, in_file, cfg, failed, valid_fraction, command)
+    _assemble(out, parts, kept, cfg, failed, valid_fraction, command)
     parts.remove()
     return CollectSummary(str(out), len(kept), last + 1, new, time.perf_counter() - t0, steps, padded, failed)
 
@@ -366,7 +368,6 @@ def _assemble(
     out: Path,
     parts: PartsDir,
     kept: list[int],
-    in_file: dict[int, bool],
     cfg: CollectConfig,
     failed: list[int],
     valid_fraction: float,
@@ -376,23 +377,22 @@ def _assemble(
     handles: list[h5py.File] = []
     try:
         by_attempt = {int(old[f"data/{k}"].attrs["attempt"]): old[f"data/{k}"] for k in demo_keys(old)} if old else {}
-        env = make_env(cfg.suite, cfg.task, cfg.obs)
-        try:
-            env.reset(episode_seed(cfg.seed, kept[0]))
-            camera = env.camera_pose().to_dict()
-            env_args = env.env_args()
-        finally:
-            env.close()
 
         def sources():
             for j in kept:
                 if j in by_attempt:
-                    yield by_attempt[j], None
+                    yield by_attempt[j]
                 else:
                     h = h5py.File(parts.success_path(j), "r")
                     handles.append(h)
-                    yield h["demo"], None
+                    yield h["demo"]
 
+        if kept[0] in by_attempt:
+            first_attrs = dict(by_attempt[kept[0]].attrs)
+        else:
+            with h5py.File(parts.success_path(kept[0]), "r") as h:
+                first_attrs = dict(h["demo"].attrs)
+        camera, env_args = json.loads(first_attrs["camera"]), json.loads(first_attrs["env_args"])
         write_dataset(
             out,
             sources(),

@@ -8,25 +8,21 @@ fixed ones), and set it through MetaWorld's public `set_task`.
 
 from __future__ import annotations
 
-import os
 import pickle
 import warnings
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+import gymnasium as gym
+import metaworld  # noqa: F401  (registers Meta-World/* ids)
+import mujoco
+import numpy as np
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from metaworld.policies import ENV_POLICY_MAP
 
-import gymnasium as gym  # noqa: E402
-import metaworld  # noqa: E402,F401  (registers Meta-World/* ids)
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
-from metaworld.policies import ENV_POLICY_MAP  # noqa: E402
-
-from envs.base import ObsConfig, PointCloudEnv, StepResult  # noqa: E402
-from envs.mujoco_camera import MujocoDepthCamera  # noqa: E402
-from envs.registry import register_suite  # noqa: E402
-from stamp_ms.pointcloud import CameraPose  # noqa: E402
+from envs.base import ObsConfig, PointCloudEnv, StepResult
+from envs.mujoco_camera import MujocoDepthCamera
+from envs.registry import register_suite
+from stamp_ms.pointcloud import CameraPose
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -86,7 +82,11 @@ class MetaWorldEnv(PointCloudEnv):
     def reset_to(self, record: dict[str, Any], initial_state: np.ndarray) -> dict[str, np.ndarray]:
         self._record = dict(record)
         self._set_variation(np.asarray(record["rand_vec"]))
-        self._env.reset(seed=int(record["episode_seed"]))
+        state_obs, _ = self._env.reset(seed=int(record["episode_seed"]))
+        if np.array_equal(self.get_sim_state(), initial_state):
+            return self._observe(state_obs)  # the variation alone reproduced the state, bit for bit
+        # Otherwise force the stored state (an extra mj_forward perturbs the solver's warm start
+        # at the 1e-14 level, so this path replays closely, not bit-exactly).
         self.set_sim_state(initial_state)
         # MetaWorld stacks the previous state into its observation; start it from this state.
         self._sim._prev_obs = self._sim._get_curr_obs_combined_no_goal()

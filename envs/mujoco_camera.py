@@ -8,6 +8,8 @@ optical axis, so no z-buffer conversion is needed here.
 
 from __future__ import annotations
 
+import os
+
 import mujoco
 import numpy as np
 
@@ -26,7 +28,14 @@ class MujocoDepthCamera:
         self.model = model
         self.fovy = float(model.cam_fovy[self.cam_id])
         self.box = CropBox(config.crop_low, config.crop_high)
-        self._renderer = mujoco.Renderer(model, config.height, config.width)
+        try:
+            self._renderer = mujoco.Renderer(model, config.height, config.width)
+        except mujoco.FatalError as e:
+            raise StampError(
+                f"MuJoCo could not open an offscreen renderer ({e}) with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}. "
+                "Set MUJOCO_GL=egl before mujoco is first imported, and install Mesa's EGL "
+                "(`bash scripts/setup_system.sh`)."
+            ) from e
 
     def pose(self, data: mujoco.MjData) -> CameraPose:
         return CameraPose(

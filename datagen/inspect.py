@@ -1,0 +1,141 @@
+"""Inspect a demonstration file: episodes, lengths, success, shapes, value ranges; draw clouds; replay.
+
+  python datagen/inspect.py data/metaworld/assembly.h5
+  python datagen/inspect.py data/metaworld/assembly.h5 --render clouds.png --demo 0
+  python datagen/inspect.py data/metaworld/assembly.h5 --replay 0
+"""
+
+import os
+import sys
+
+# This file is named like the standard library's `inspect`; run as a script, its folder
+# would come first on sys.path and shadow it. Drop that entry before anything imports it.
+if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
+    sys.path.pop(0)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from datagen.cli_common import run_main  # noqa: E402
+from stamp_ms.data.hdf5_format import demo_keys, open_dataset  # noqa: E402
+from stamp_ms.errors import DatasetError  # noqa: E402
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="datagen/inspect.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("file", type=Path, help="a stamp-ms .h5 dataset")
+    p.add_argument("--render", type=Path, metavar="OUT.png", help="draw point-cloud frames of --demo into a PNG")
+    p.add_argument("--demo", type=int, default=0, help="demo index for --render")
+    p.add_argument("--frames", type=int, default=4, help="frames to draw with --render (evenly spaced)")
+    p.add_argument("--replay", type=int, metavar="K", help="replay demo K in the simulator and report success and state drift")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    return p
+
+
+def summarize(path: Path) -> dict:
+    with open_dataset(path) as f:
+        data = f["data"]
+        keys = demo_keys(f)
+        attrs = {k: data.attrs[k] for k in data.attrs}
+        demos = []
+        ranges: dict[str, list] = {}
+        shapes: dict[str, tuple] = {}
+        for k in keys:
+            g = data[k]
+            demos.append({
+                "demo": k,
+                "length": int(g.attrs["num_samples"]),
+                "success": bool(g.attrs["success"]) if "success" in g.attrs else None,
+                "success_step": int(g.attrs.get("success_step", -1)),
+                "padded_frames": int(g.attrs.get("padded_frames", 0)),
+            })
+            arrays = {"actions": g["actions"], "rewards": g["rewards"], **{f"obs/{o}": g["obs"][o] for o in g["obs"]}}
+            if "states" in g:
+                arrays["states"] = g["states"]
+            for name, ds in arrays.items():
+                a = ds[()]
+                if not np.all(np.isfinite(a)):
+                    raise DatasetError(f"{k}/{name} holds NaN/inf values; the file is damaged. Re-collect it.")
+                shapes[name] = (shapes.get(name, (0,))[0] + a.shape[0], *a.shape[1:])
+                lo, hi = float(a.min()), float(a.max())
+                old = ranges.get(name, [lo, hi])
+                ranges[name] = [min(old[0], lo), max(old[1], hi)]
+        masks = {m: len(f[f"mask/{m}"]) for m in f["mask"]} if "mask" in f else {}
+    meta = {k: (json.loads(v) if isinstance(v, str) and v[:1] in "[{" else v) for k, v in attrs.items()}
+    return {
+        "file": str(path),
+        "format": meta.get("stamp_ms_format"),
+        "suite": meta.get("suite"),
+        "task": meta.get("task"),
+        "episodes": len(keys),
+        "total_steps": int(meta.get("total", 0)),
+        "masks": masks,
+        "config": meta.get("config"),
+        "command": meta.get("command"),
+        "demos": demos,
+        "arrays": {n: {"shape": list(shapes[n]), "min": ranges[n][0], "max": ranges[n][1]} for n in shapes},
+    }
+
+
+def print_summary(s: dict) -> None:
+    print(f"{s['file']}  (stamp-ms format {s['format']})")
+    print(f"  {s['suite']}/{s['task']}: {s['episodes']} episodes, {s['total_steps']} steps; masks {s['masks']}")
+    if s["config"]:
+        o = s["config"]["obs"]
+        print(f"  camera {o['camera']} {o['width']}x{o['height']}, N={o['num_points']}, crop {o['crop_low']}..{o['crop_high']}, "
+              f"max_steps {s['config']['max_steps']}, seed {s['config']['seed']}")
+    if s["command"]:
+        print(f"  made by: {s['command']}")
+    print(f"\n  {'demo':<10}{'length':>8}{'success':>9}{'at step':>9}{'padded':>8}")
+    for d in s["demos"]:
+        print(f"  {d['demo']:<10}{d['length']:>8}{str(d['success']):>9}{d['success_step']:>9}{d['padded_frames']:>8}")
+    print(f"\n  {'array':<18}{'shape (all demos)':<22}{'min':>12}{'max':>12}")
+    for name, a in s["arrays"].items():
+        print(f"  {name:<18}{str(tuple(a['shape'])):<22}{a['min']:>12.4g}{a['max']:>12.4g}")
+
+
+def render(path: Path, demo: int, n_frames: int, out: Path) -> None:
+    from stamp_ms.pointcloud.figures import plot_clouds
+
+    with open_dataset(path) as f:
+        keys = demo_keys(f)
+        if not 0 <= demo < len(keys):
+            raise DatasetError(f"{path} has demos 0..{len(keys) - 1}; there is no demo {demo}")
+        g = f[f"data/{keys[demo]}"]
+        T = int(g.attrs["num_samples"])
+        ts = np.unique(np.linspace(0, T - 1, max(1, n_frames)).round().astype(int))
+        clouds = [g["obs/point_cloud"][t] for t in ts]
+        colors = [g["obs/point_rgb"][t] for t in ts] if "point_rgb" in g["obs"] else None
+        task = f["data"].attrs.get("task", "")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot_clouds(clouds, [f"t = {t}" for t in ts], out, colors=colors, suptitle=f"{task} {keys[demo]} ({len(clouds[0])} points)")
+    print(f"wrote {out}")
+
+
+def main() -> int:
+    args = build_parser().parse_args()
+    s = summarize(args.file)
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        print_summary(s)
+    if args.render:
+        render(args.file, args.demo, args.frames, args.render)
+    if args.replay is not None:
+        from datagen.replay import replay_demo
+
+        r = replay_demo(str(args.file), args.replay)
+        verdict = "OK" if r.success_replayed == r.success_stored and r.max_state_drift < 1e-6 else "MISMATCH"
+        print(
+            f"replay {r.demo}: {r.steps} steps, success stored {r.success_stored} / replayed {r.success_replayed}, "
+            f"max state drift {r.max_state_drift:.3g}, final {r.final_state_drift:.3g}, max cloud drift {r.max_cloud_drift:.3g} m  [{verdict}]"
+        )
+        return 0 if verdict == "OK" else 1
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(main)
