@@ -9,10 +9,16 @@ refused, never overwritten. Format: docs/dataset-format.md.
 
 from __future__ import annotations
 
-import argparse
 import os
-import shlex
 import sys
+
+# datagen/inspect.py is named like the standard library's `inspect`; a script here would put
+# this folder first on sys.path and shadow it. Drop that entry before anything imports `inspect`.
+if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
+    sys.path.pop(0)
+
+import argparse  # noqa: E402
+import shlex  # noqa: E402
 from pathlib import Path
 
 from tqdm import tqdm

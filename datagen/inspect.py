@@ -8,8 +8,8 @@
 import os
 import sys
 
-# This file is named like the standard library's `inspect`; run as a script, its folder
-# would come first on sys.path and shadow it. Drop that entry before anything imports it.
+# datagen/inspect.py is named like the standard library's `inspect`; a script here would put
+# this folder first on sys.path and shadow it. Drop that entry before anything imports `inspect`.
 if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
     sys.path.pop(0)
 
@@ -83,7 +83,9 @@ def summarize(path: Path) -> dict:
 def print_summary(s: dict) -> None:
     print(f"{s['file']}  (stamp-ms format {s['format']})")
     print(f"  {s['suite']}/{s['task']}: {s['episodes']} episodes, {s['total_steps']} steps; masks {s['masks']}")
-    if s["config"]:
+    if s["config"] and "source" in s["config"]:
+        print(f"  converted from {s['config']['source']['format']}: {s['config']['source']['path']}")
+    elif s["config"]:
         o = s["config"]["obs"]
         print(f"  camera {o['camera']} {o['width']}x{o['height']}, N={o['num_points']}, crop {o['crop_low']}..{o['crop_high']}, "
               f"max_steps {s['config']['max_steps']}, seed {s['config']['seed']}")

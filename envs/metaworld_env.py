@@ -1,9 +1,12 @@
 """MetaWorld v3 (all 50 tasks) with point-cloud observations and scripted experts.
 
 An episode's variation is MetaWorld's `rand_vec` (initial object and goal
-positions). We draw it from the episode seed inside the task's own
-`_random_reset_space`, so every seed is a new variation (not one of MT1's 50
-fixed ones), and set it through MetaWorld's public `set_task`.
+positions). Every episode seed gives a new variation (not one of MT1's 50
+fixed ones), drawn the way MetaWorld's own task generator draws them: a
+seeded reset with the vector unfrozen, so the task's rejection sampling (e.g.
+coffee-pull keeps the mug away from the goal) accepts it; the accepted vector
+is then frozen as a Task and set through MetaWorld's public `set_task`, the
+same path a replay takes.
 """
 
 from __future__ import annotations
@@ -71,9 +74,16 @@ class MetaWorldEnv(PointCloudEnv):
         data = dict(self._task_template, rand_vec=np.asarray(rand_vec, dtype=np.float64))
         self._sim.set_task(metaworld.Task(env_name=self.task, data=pickle.dumps(data)))
 
+    def _draw_variation(self, episode_seed: int) -> np.ndarray:
+        sim = self._sim
+        sim._freeze_rand_vec = False
+        sim.seeded_rand_vec = True
+        sim.seed(int(episode_seed))
+        sim.reset()
+        return np.array(sim._last_rand_vec, dtype=np.float64)
+
     def reset(self, episode_seed: int) -> dict[str, np.ndarray]:
-        space = self._sim._random_reset_space
-        rand_vec = np.random.default_rng(episode_seed).uniform(space.low, space.high)
+        rand_vec = self._draw_variation(episode_seed)
         self._record = {"episode_seed": int(episode_seed), "rand_vec": rand_vec.tolist()}
         self._set_variation(rand_vec)
         state_obs, _ = self._env.reset(seed=int(episode_seed))
@@ -122,9 +132,17 @@ class MetaWorldEnv(PointCloudEnv):
             obs["point_rgb"] = cloud.rgb
         return obs
 
-    def world_points(self) -> np.ndarray:
-        """The uncropped back-projected cloud of the current state (for checks and pictures)."""
-        return self._camera.world_points(self._sim.data)[0]
+    def world_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The uncropped back-projected cloud of the current state and each point's geom id (-1: none)."""
+        return self._camera.world_points(self._sim.data)[0], self._camera.render_geom_ids(self._sim.data)
+
+    @property
+    def mj_model(self) -> mujoco.MjModel:
+        return self._sim.model
+
+    @property
+    def mj_data(self) -> mujoco.MjData:
+        return self._sim.data
 
     # ---- simulator state ------------------------------------------------
     def get_sim_state(self) -> np.ndarray:
@@ -137,9 +155,6 @@ class MetaWorldEnv(PointCloudEnv):
         m, d = self._sim.model, self._sim.data
         mujoco.mj_setState(m, d, np.asarray(state, dtype=np.float64), _STATE_SPEC)
         mujoco.mj_forward(m, d)
-
-    def body_position(self, name: str) -> np.ndarray:
-        return self._sim.data.body(name).xpos.copy()
 
     def camera_pose(self) -> CameraPose:
         return self._camera.pose(self._sim.data)

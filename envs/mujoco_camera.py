@@ -60,6 +60,15 @@ class MujocoDepthCamera:
         r.update_scene(data, camera=self.cam_id)
         return r.render().copy()
 
+    def render_geom_ids(self, data: mujoco.MjData) -> np.ndarray:
+        """(H*W,) id of the geom each pixel sees (-1: background), aligned with `world_points`."""
+        r = self._renderer
+        r.enable_segmentation_rendering()
+        r.update_scene(data, camera=self.cam_id)
+        seg = r.render()[..., 0].copy()
+        r.disable_segmentation_rendering()
+        return seg.reshape(-1)
+
     def world_points(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray | None]:
         """All pixels as world points (uncropped), with colours when the config asks for them."""
         pts = depth_to_world_points(self.render_depth(data), self.pose(data))

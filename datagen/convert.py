@@ -1,0 +1,121 @@
+"""Convert other tools' demonstration files into the stamp-ms HDF5 format.
+
+  python datagen/convert.py --from dp3-zarr metaworld_assembly_expert.zarr --out data/assembly.h5 --suite metaworld --task assembly
+
+dp3-zarr: DP3 / FlowPolicy's zarr stores: data/point_cloud (T, N, 3 or 6: xyz[+rgb 0..255]),
+data/state (T, D_s), data/action (T, D_a), optional data/full_state, meta/episode_ends (E,).
+Converted demos have no simulator states (they cannot be replayed) and zero rewards.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# datagen/inspect.py is named like the standard library's `inspect`; a script here would put
+# this folder first on sys.path and shadow it. Drop that entry before anything imports `inspect`.
+if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
+    sys.path.pop(0)
+
+import argparse  # noqa: E402
+import shlex  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from datagen.cli_common import fraction, run_main
+from stamp_ms.data.hdf5_format import Episode, write_dataset
+from stamp_ms.errors import DatasetError, StampError
+
+_REQUIRED = ("data/point_cloud", "data/state", "data/action", "meta/episode_ends")
+
+
+def read_dp3_zarr(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    import zarr
+
+    if not path.exists():
+        raise DatasetError(f"{path} does not exist")
+    try:
+        root = zarr.open(str(path), mode="r")
+    except Exception as e:  # zarr raises several types for a non-store path
+        raise DatasetError(f"{path} is not a readable zarr store ({e})") from e
+    missing = [k for k in _REQUIRED if k not in root]
+    if missing:
+        raise DatasetError(f"{path} is not a DP3-style zarr store: missing {', '.join(missing)} (needs {', '.join(_REQUIRED)})")
+    arrays = {k: np.asarray(root[f"data/{k}"]) for k in ("point_cloud", "state", "action", "full_state") if f"data/{k}" in root}
+    ends = np.asarray(root["meta/episode_ends"]).astype(np.int64)
+    T = len(arrays["action"])
+    if len(ends) == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] != T:
+        raise DatasetError(f"{path}: meta/episode_ends {ends.tolist()[:8]}... must rise strictly and end at {T} (the number of steps)")
+    for k, a in arrays.items():
+        if len(a) != T:
+            raise DatasetError(f"{path}: data/{k} has {len(a)} steps but data/action has {T}")
+        if not np.all(np.isfinite(a)):
+            raise DatasetError(f"{path}: data/{k} holds NaN/inf values; nothing was written")
+    pc = arrays["point_cloud"]
+    if pc.ndim != 3 or pc.shape[-1] not in (3, 6):
+        raise DatasetError(f"{path}: data/point_cloud has shape {pc.shape}; expected (T, N, 3) or (T, N, 6)")
+    return arrays, ends
+
+
+def dp3_episodes(arrays: dict[str, np.ndarray], ends: np.ndarray, source: str) -> Iterator[Episode]:
+    starts = np.concatenate([[0], ends[:-1]])
+    for i, (s, e) in enumerate(zip(starts, ends)):
+        pc = arrays["point_cloud"][s:e]
+        obs = {"point_cloud": pc[..., :3].astype(np.float32), "agent_pos": arrays["state"][s:e].astype(np.float32)}
+        if pc.shape[-1] == 6:
+            obs["point_rgb"] = np.clip(np.rint(pc[..., 3:]), 0, 255).astype(np.uint8)
+        if "full_state" in arrays:
+            obs["full_state"] = arrays["full_state"][s:e].astype(np.float32)
+        n = int(e - s)
+        dones = np.zeros(n, dtype=np.uint8)
+        dones[-1] = 1
+        yield Episode(
+            actions=arrays["action"][s:e].astype(np.float32),
+            rewards=np.zeros(n, dtype=np.float32),
+            dones=dones,
+            obs=obs,
+            attrs={"source": source, "source_episode": i, "expert": "unknown (converted)"},
+        )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="datagen/convert.py", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("input", type=Path, help="input store")
+    p.add_argument("--from", dest="fmt", choices=["dp3-zarr"], required=True, help="input format")
+    p.add_argument("--out", type=Path, required=True, help="output .h5 (must not exist)")
+    p.add_argument("--suite", default="metaworld", help="suite the demos come from (for evaluation)")
+    p.add_argument("--task", help="task name (default: taken from the input's file name)")
+    p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
+    if args.out.exists():
+        raise StampError(f"{args.out} already exists; it was left untouched. Choose another --out or delete it first.")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    arrays, ends = read_dp3_zarr(args.input)
+    task = args.task or args.input.stem
+    n_points = int(arrays["point_cloud"].shape[1])
+    n = write_dataset(
+        args.out,
+        dp3_episodes(arrays, ends, str(args.input)),
+        suite=args.suite,
+        task=task,
+        env_args={"env_name": task, "type": args.suite, "env_kwargs": {}},
+        config={"source": {"format": args.fmt, "path": str(args.input.resolve())}, "suite": args.suite, "task": task,
+                "obs": {"num_points": n_points, "rgb": arrays["point_cloud"].shape[-1] == 6}},
+        extra={"num_points": n_points, "command": shlex.join([sys.executable, *sys.argv]),
+               "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+        valid_fraction=args.valid_fraction,
+    )
+    print(f"converted {n} episodes ({ends[-1]} steps, {n_points} points per cloud) from {args.input} into {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(main)
