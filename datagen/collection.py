@@ -151,7 +151,7 @@ class PartsDir:
         for stale in self.root.glob(".tmp-*"):  # leftovers of a killed write
             stale.unlink()
         meta = self.root / "settings.json"
-        if meta.exists():
+        if meta.exists() and self.done():
             old = json.loads(meta.read_text())
             diffs = config_differences(old, settings)
             if diffs:
@@ -160,7 +160,7 @@ class PartsDir:
                     + "\n  ".join(diffs)
                     + f"\nRun the original command to finish it, choose another --out, or delete {self.root}."
                 )
-        else:
+        else:  # new, or nothing finished yet: nothing to protect
             _atomic_write_text(meta, json.dumps(settings, indent=2))
 
     def success_path(self, attempt: int) -> Path:

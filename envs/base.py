@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from stamp_ms.errors import StampError
-from stamp_ms.pointcloud import CameraPose
+from stamp_ms.pointcloud import CameraPose, CropBox
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,7 @@ class ObsConfig:
         # Normalise lists (from JSON) to tuples so configs compare equal.
         object.__setattr__(self, "crop_low", tuple(float(v) for v in self.crop_low))
         object.__setattr__(self, "crop_high", tuple(float(v) for v in self.crop_high))
+        CropBox(self.crop_low, self.crop_high)  # validates the box
 
 
 @dataclass

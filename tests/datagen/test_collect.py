@@ -1,0 +1,128 @@
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+
+from datagen.collection import CollectConfig, PartsDir
+from stamp_ms.data import read_info
+from tests.datagen.conftest import REPO, run_cli
+
+
+def sha(path) -> str:
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+def test_real_collection(reach_dataset):
+    out, r = reach_dataset
+    assert "kept 2 / tried" in r.stdout
+    info = read_info(out)
+    assert (info.suite, info.task, info.num_demos, info.total) == ("metaworld", "reach-v3", 2, 200)
+    cfg = CollectConfig.from_dict(info.config)
+    assert cfg.obs.camera == "corner2" and cfg.obs.num_points == 1024 and cfg.max_steps == 100
+    assert info.extra["package_versions"]["mujoco"] == "3.3.0"
+    assert "datagen/collect.py" in info.extra["command"]
+    with h5py.File(out, "r") as f:
+        g = f["data/demo_0"]
+        assert g["obs/point_cloud"].shape == (100, 1024, 3)
+        assert g["obs/agent_pos"].shape == (100, 9) and g["obs/full_state"].shape == (100, 39)
+        assert g["actions"].shape == (100, 4) and np.abs(g["actions"][()]).max() <= 1.0
+        assert bool(g.attrs["success"]) and 0 <= g.attrs["success_step"] < 100
+        assert g["states"].shape[0] == 100
+        assert g["dones"][-1] == 1 and g["dones"][:-1].sum() == 0
+        # the two demos are different variations
+        assert not np.array_equal(f["data/demo_0/obs/full_state"][0], f["data/demo_1/obs/full_state"][0])
+    assert not PartsDir(out).exists()
+
+
+def test_second_run_does_nothing_and_changes_nothing(reach_dataset):
+    out, _ = reach_dataset
+    before = sha(out)
+    r = run_cli("collect", "--task", "reach", "--episodes", "2", "--max-steps", "100", "--out", out)
+    assert r.returncode == 0 and "nothing to do" in r.stdout
+    assert sha(out) == before
+
+
+def test_mismatched_settings_are_refused(reach_dataset):
+    out, _ = reach_dataset
+    before = sha(out)
+    r = run_cli("collect", "--task", "reach", "--episodes", "3", "--max-steps", "100", "--num-points", "512", "--out", out)
+    assert r.returncode != 0
+    assert "other settings" in r.stderr and "num_points" in r.stderr and "Traceback" not in r.stderr
+    assert sha(out) == before
+
+
+def test_extending_keeps_existing_demos(tmp_path, reach_dataset):
+    src, _ = reach_dataset
+    out = tmp_path / "more.h5"
+    out.write_bytes(src.read_bytes())
+    r = run_cli("collect", "--task", "reach", "--episodes", "3", "--max-steps", "100", "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert "1 new attempts" in r.stdout
+    with h5py.File(src, "r") as a, h5py.File(out, "r") as b:
+        assert len(b["data"].keys()) == 3
+        for k in ("demo_0", "demo_1"):
+            assert np.array_equal(a[f"data/{k}/obs/point_cloud"][()], b[f"data/{k}/obs/point_cloud"][()])
+
+
+def test_killed_run_resumes_with_only_missing_episodes(tmp_path):
+    out = tmp_path / "resume.h5"
+    args = ["datagen/collect.py", "--task", "reach", "--episodes", "4", "--max-steps", "80", "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    parts = PartsDir(out)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (parts.exists() and len(parts.done()) >= 2):
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = parts.done()
+    assert len(done_before) >= 2
+    assert not out.exists()  # no half-written output
+    r = run_cli("collect", "--task", "reach", "--episodes", "4", "--max-steps", "80", "--out", out)
+    assert r.returncode == 0, r.stderr
+    new = int(r.stdout.split(" new attempts")[0].rsplit(";", 1)[1])
+    tried = int(r.stdout.split("/ tried ")[1].split()[0])
+    assert new == tried - len(done_before)  # only the missing attempts ran
+    info = read_info(out)
+    assert info.num_demos == 4
+    # the resumed file equals an uninterrupted collection of the same settings
+    ref = tmp_path / "ref.h5"
+    assert run_cli("collect", "--task", "reach", "--episodes", "4", "--max-steps", "80", "--workers", "2", "--out", ref).returncode == 0
+    with h5py.File(out, "r") as a, h5py.File(ref, "r") as b:
+        for k in a["data"].keys():
+            assert np.array_equal(a[f"data/{k}/obs/point_cloud"][()], b[f"data/{k}/obs/point_cloud"][()]), k
+            assert a[f"data/{k}"].attrs["seed"] == b[f"data/{k}"].attrs["seed"]
+    assert not parts.exists()
+
+
+def test_bad_arguments_fail_clearly(tmp_path):
+    r = run_cli("collect", "--task", "reach", "--episodes", "0", "--out", tmp_path / "x.h5")
+    assert r.returncode != 0 and "must be at least 1" in r.stderr
+    r = run_cli("collect", "--task", "reach-the-moon", "--episodes", "1", "--out", tmp_path / "x.h5")
+    assert r.returncode == 2 and "Valid tasks (50)" in r.stderr and "assembly-v3" in r.stderr
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    r = run_cli("collect", "--task", "reach", "--episodes", "1", "--out", blocker / "x.h5")
+    assert r.returncode == 2 and "cannot create the output folder" in r.stderr
+    r = run_cli("collect", "--task", "reach", "--episodes", "1", "--out", tmp_path / "x.txt")
+    assert r.returncode == 2 and ".h5" in r.stderr
+    r = run_cli("collect", "--task", "reach", "--episodes", "1", "--crop-low", "0", "0", "5", "--crop-high", "1", "1", "1", "--out", tmp_path / "x.h5")
+    assert r.returncode == 2 and "crop box" in r.stderr
+    assert not any(p.suffix == ".h5" for p in tmp_path.iterdir())
+
+
+def test_empty_crop_is_an_error_and_writes_no_output(tmp_path):
+    out = tmp_path / "empty.h5"
+    r = run_cli("collect", "--task", "reach", "--episodes", "1", "--max-steps", "5",
+                "--crop-low", "5", "5", "5", "--crop-high", "6", "6", "6", "--out", out)
+    assert r.returncode == 2 and "empty after cropping" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_list_tasks():
+    r = run_cli("collect", "--list-tasks")
+    assert r.returncode == 0 and len(r.stdout.split()) == 50

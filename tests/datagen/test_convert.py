@@ -1,0 +1,54 @@
+import numpy as np
+import zarr
+
+from stamp_ms.data import WindowConfig, WindowDataset, read_info
+from tests.datagen.conftest import run_cli
+
+
+def write_dp3_zarr(path, ends=(10, 25), n_points=64, rgb=True):
+    rng = np.random.default_rng(0)
+    T = ends[-1]
+    root = zarr.open(str(path), mode="w")
+    pc = rng.uniform(0, 1, (T, n_points, 6 if rgb else 3)).astype(np.float32)
+    if rgb:
+        pc[..., 3:] *= 255
+    root.create_dataset("data/point_cloud", data=pc)
+    root.create_dataset("data/state", data=rng.normal(size=(T, 9)).astype(np.float32))
+    root.create_dataset("data/action", data=rng.uniform(-1, 1, (T, 4)).astype(np.float32))
+    root.create_dataset("meta/episode_ends", data=np.array(ends, dtype=np.int64))
+    return pc
+
+
+def test_dp3_zarr_converts_and_trains(tmp_path):
+    src = tmp_path / "metaworld_reach_expert.zarr"
+    pc = write_dp3_zarr(src)
+    out = tmp_path / "reach.h5"
+    r = run_cli("convert", "--from", "dp3-zarr", src, "--out", out, "--task", "reach")
+    assert r.returncode == 0, r.stderr
+    info = read_info(out)
+    assert info.num_demos == 2 and info.total == 25 and info.task == "reach"
+    ds = WindowDataset(out, WindowConfig(obs_horizon=2, past_actions=1, action_horizon=4), split=None)
+    assert len(ds) == 25
+    w = ds[10]  # first step of episode 2
+    assert np.allclose(w["point_cloud"][1].numpy(), pc[10, :, :3])
+    import h5py
+
+    with h5py.File(out, "r") as f:
+        assert f["data/demo_1/obs/point_rgb"].dtype == np.uint8
+        assert f["data/demo_1/obs/point_rgb"].shape == (15, 64, 3)
+
+
+def test_bad_zarr_and_existing_output_are_refused(tmp_path):
+    src = tmp_path / "x.zarr"
+    write_dp3_zarr(src, ends=(10, 20, 25))
+    zarr.open(str(src), mode="a")["meta/episode_ends"][:] = np.array([10, 30, 25])
+    r = run_cli("convert", "--from", "dp3-zarr", src, "--out", tmp_path / "x.h5")
+    assert r.returncode == 2 and "episode_ends" in r.stderr and not (tmp_path / "x.h5").exists()
+    good = tmp_path / "g.zarr"
+    write_dp3_zarr(good)
+    existing = tmp_path / "keep.h5"
+    existing.write_bytes(b"precious")
+    r = run_cli("convert", "--from", "dp3-zarr", good, "--out", existing)
+    assert r.returncode == 2 and "left untouched" in r.stderr and existing.read_bytes() == b"precious"
+    r = run_cli("convert", "--from", "dp3-zarr", tmp_path / "nope.zarr", "--out", tmp_path / "n.h5")
+    assert r.returncode == 2 and "does not exist" in r.stderr

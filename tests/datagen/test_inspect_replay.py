@@ -1,0 +1,30 @@
+import json
+
+from datagen.replay import replay_demo
+from tests.datagen.conftest import run_cli
+
+
+def test_replay_of_a_collected_demo_succeeds_exactly(reach_dataset):
+    out, _ = reach_dataset
+    rep = replay_demo(str(out), 1)
+    assert rep.success_stored and rep.success_replayed
+    assert rep.max_state_drift == 0.0 and rep.max_cloud_drift == 0.0
+
+
+def test_inspect_cli_summary_render_and_replay(reach_dataset, tmp_path):
+    out, _ = reach_dataset
+    png = tmp_path / "c.png"
+    r = run_cli("inspect", out, "--render", png, "--replay", "0")
+    assert r.returncode == 0, r.stderr
+    assert "demo_0" in r.stdout and "obs/point_cloud" in r.stdout and "[OK]" in r.stdout
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    s = json.loads(run_cli("inspect", out, "--json").stdout)
+    assert s["episodes"] == 2 and s["arrays"]["obs/point_cloud"]["shape"] == [200, 1024, 3]
+    assert all(d["success"] for d in s["demos"])
+
+
+def test_inspect_names_a_corrupt_file(tmp_path):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5 at all")
+    r = run_cli("inspect", bad)
+    assert r.returncode == 2 and "corrupt" in r.stderr and "Traceback" not in r.stderr
