@@ -3,11 +3,24 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
 import pytest  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def run_cli(script: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run a datagen script exactly as a user does: `python datagen/<script>.py ...` from the repo root."""
+    return subprocess.run([sys.executable, f"datagen/{script}.py", *map(str, args)], cwd=REPO,
+                          capture_output=True, text=True, timeout=timeout)
+
+
 @pytest.fixture(scope="session")
-def repo_root() -> str:
-    return REPO
+def reach_dataset(tmp_path_factory):
+    """A real 2-episode collection, shared by the read-only tests."""
+    out = tmp_path_factory.mktemp("collect") / "reach.h5"
+    r = run_cli("collect", "--task", "reach", "--episodes", "2", "--max-steps", "100", "--out", out)
+    assert r.returncode == 0, r.stderr
+    return out, r

@@ -10,7 +10,7 @@ import numpy as np
 
 from datagen.collection import CollectConfig, PartsDir
 from stamp_ms.data import read_info
-from tests.datagen.conftest import REPO, run_cli
+from tests.conftest import REPO, run_cli
 
 
 def sha(path) -> str:

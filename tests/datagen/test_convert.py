@@ -2,7 +2,7 @@ import numpy as np
 import zarr
 
 from stamp_ms.data import WindowConfig, WindowDataset, read_info
-from tests.datagen.conftest import run_cli
+from tests.conftest import run_cli
 
 
 def write_dp3_zarr(path, ends=(10, 25), n_points=64, rgb=True):

@@ -1,7 +1,7 @@
 import json
 
 from datagen.replay import replay_demo
-from tests.datagen.conftest import run_cli
+from tests.conftest import run_cli
 
 
 def test_replay_of_a_collected_demo_succeeds_exactly(reach_dataset):

@@ -1,0 +1,116 @@
+"""Collection throughput beside its floor, measured in one run.
+
+  python bench/datagen.py [--task reach] [--episodes 4] [--workers 2] [--json out.json]
+
+floor      : simulator step + depth render + Open3D FPS alone, per step (no expert,
+             no back-projection/crop, no storage) - what any point-cloud collector pays
+per worker : `run_expert_episode` in this process (expert, clouds, states), env steps/s
+all workers: a real `collect()` into a temporary file with --workers processes,
+             wall clock including process start-up and writing the file
+Target: per-worker throughput >= 70% of the floor.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# This file is named like the `datagen` package it measures; run as a script, its folder would
+# come first on sys.path and shadow the package. Drop that entry before importing it.
+if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
+    sys.path.pop(0)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from datagen.collection import CollectConfig, collect, run_expert_episode  # noqa: E402
+from envs import make_env, suite_class  # noqa: E402
+from stamp_ms.pointcloud import depth_to_world_points, farthest_point_sample  # noqa: E402
+
+
+def measure_floor(cfg: CollectConfig, steps: int) -> dict[str, float]:
+    env = make_env(cfg.suite, cfg.task, cfg.obs)
+    cam, sim, box = env._camera, env._sim, env._camera.box
+    env.reset(0)
+    rng = np.random.default_rng(0)
+    t_sim = t_render = t_fps = 0.0
+    for _ in range(steps):
+        a = rng.uniform(-1, 1, 4)
+        t0 = time.perf_counter()
+        env._env.step(a)
+        t1 = time.perf_counter()
+        depth = cam.render_depth(sim.data)
+        t2 = time.perf_counter()
+        pts = depth_to_world_points(depth, cam.pose(sim.data))
+        pts = pts[box.contains(pts)]
+        t3 = time.perf_counter()
+        farthest_point_sample(pts, cfg.obs.num_points)
+        t4 = time.perf_counter()
+        t_sim, t_render, t_fps = t_sim + t1 - t0, t_render + t2 - t1, t_fps + t4 - t3
+    env.close()
+    per_step = (t_sim + t_render + t_fps) / steps
+    return {"sim_ms": 1e3 * t_sim / steps, "render_ms": 1e3 * t_render / steps, "fps_ms": 1e3 * t_fps / steps,
+            "steps_per_s": 1.0 / per_step}
+
+
+def measure_worker(cfg: CollectConfig, episodes: int) -> float:
+    env = make_env(cfg.suite, cfg.task, cfg.obs)
+    run_expert_episode(env, cfg, 0)  # warm-up
+    t0 = time.perf_counter()
+    for j in range(1, episodes + 1):
+        run_expert_episode(env, cfg, j)
+    dt = time.perf_counter() - t0
+    env.close()
+    return episodes * cfg.max_steps / dt
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--suite", default="metaworld")
+    p.add_argument("--task", default="reach")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    cls = suite_class(args.suite)
+    cfg = CollectConfig(args.suite, cls.canonical_task(args.task), cls.default_obs_config(), max_steps=args.max_steps)
+
+    floor = measure_floor(cfg, 400)
+    worker = measure_worker(cfg, args.episodes)
+    with tempfile.TemporaryDirectory() as tmp:
+        n = args.episodes * args.workers
+        t0 = time.perf_counter()
+        s = collect(cfg, Path(tmp) / "bench.h5", n, workers=args.workers)
+        wall = time.perf_counter() - t0
+    total = s.steps / wall
+
+    rows = [
+        ("floor (sim + depth render + FPS)", floor["steps_per_s"], "1 process"),
+        ("collection, per worker", worker, "1 process"),
+        (f"collection, all workers (x{args.workers})", total, f"{args.workers} processes, wall clock"),
+    ]
+    print(f"{cfg.suite}/{cfg.task}, {cfg.obs.width}x{cfg.obs.height} depth, N={cfg.obs.num_points}, "
+          f"{os.cpu_count()} CPUs, python {sys.version.split()[0]}")
+    print(f"floor per step: sim {floor['sim_ms']:.2f} ms, depth render {floor['render_ms']:.2f} ms, FPS {floor['fps_ms']:.2f} ms")
+    print(f"\n{'measure':<40}{'env steps/s':>12}  notes")
+    for name, v, note in rows:
+        print(f"{name:<40}{v:>12.1f}  {note}")
+    ratio = worker / floor["steps_per_s"]
+    print(f"\nper-worker / floor = {ratio:.2f} (target >= 0.70: {'met' if ratio >= 0.7 else 'NOT met'})")
+    result = {"suite": cfg.suite, "task": cfg.task, "cpus": os.cpu_count(), "floor": floor,
+              "per_worker_steps_per_s": worker, "all_workers_steps_per_s": total, "workers": args.workers,
+              "per_worker_over_floor": ratio}
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
