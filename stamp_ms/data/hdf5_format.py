@@ -1,0 +1,237 @@
+"""The demonstration file: robomimic's HDF5 layout plus our metadata (docs/dataset-format.md).
+
+    data/                  attrs: total, env_args (JSON), stamp_ms_* metadata
+      demo_K/              attrs: num_samples, seed, success, expert, ...
+        actions (T, D_a)  rewards (T,)  dones (T,)  states (T, D_sim)
+        obs/point_cloud (T, N, 3)  obs/agent_pos (T, D_s)  obs/full_state (T, D_f)  [obs/point_rgb]
+    mask/train, mask/valid  demo names
+
+Files are written to a temporary name and renamed into place, so a reader
+never sees a half-written file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import h5py
+import numpy as np
+
+from stamp_ms.errors import DatasetError
+
+FORMAT_VERSION = "1.0"
+_DEMO_RE = re.compile(r"^demo_(\d+)$")
+_POINTS_PER_CHUNK_FRAMES = 16  # a chunk holds 16 consecutive clouds: a training window is 1-2 chunk reads
+
+
+@dataclass
+class Episode:
+    """One demonstration in memory; `obs` maps observation key -> (T, ...) array."""
+
+    actions: np.ndarray
+    rewards: np.ndarray
+    dones: np.ndarray
+    obs: dict[str, np.ndarray]
+    states: np.ndarray | None = None
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t = len(self.actions)
+        lengths = {"rewards": len(self.rewards), "dones": len(self.dones), **{f"obs/{k}": len(v) for k, v in self.obs.items()}}
+        if self.states is not None:
+            lengths["states"] = len(self.states)
+        bad = {k: n for k, n in lengths.items() if n != t}
+        if bad:
+            raise DatasetError(f"episode arrays disagree in length: actions has {t} steps but {bad}")
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class DatasetInfo:
+    """What a file says about itself (the `data` group's attributes, decoded)."""
+
+    path: str
+    format_version: str
+    suite: str
+    task: str
+    env_args: dict[str, Any]
+    config: dict[str, Any]
+    extra: dict[str, Any]
+    num_demos: int
+    total: int
+
+
+def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
+    if len(shape) >= 3:  # clouds: whole frames, a few at a time
+        return (min(shape[0], _POINTS_PER_CHUNK_FRAMES), *shape[1:])
+    return (min(shape[0], 1024), *shape[1:])
+
+
+def _put(group: h5py.Group, name: str, arr: np.ndarray) -> None:
+    arr = np.ascontiguousarray(arr)
+    if arr.shape[0] == 0:
+        group.create_dataset(name, data=arr)
+        return
+    group.create_dataset(name, data=arr, chunks=_chunks(arr.shape), compression="gzip", compression_opts=4, shuffle=True)
+
+
+def _attr(value: Any) -> Any:
+    if isinstance(value, (dict, list, tuple)):
+        return json.dumps(value)
+    if value is None:
+        return "null"
+    return value
+
+
+def write_episode(group: h5py.Group, ep: Episode) -> None:
+    """Write one demo into an (empty) group, with robomimic's keys."""
+    _put(group, "actions", ep.actions.astype(np.float32))
+    _put(group, "rewards", ep.rewards.astype(np.float32))
+    _put(group, "dones", ep.dones.astype(np.uint8))
+    if ep.states is not None:
+        _put(group, "states", ep.states.astype(np.float64))
+    obs = group.create_group("obs")
+    for key, arr in ep.obs.items():
+        _put(obs, key, arr)
+    group.attrs["num_samples"] = ep.num_samples
+    for k, v in ep.attrs.items():
+        group.attrs[k] = _attr(v)
+
+
+def _decode_attr(v: Any) -> Any:
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, str) and (v == "null" or (v[:1] and v[:1] in "[{")):
+        try:
+            return json.loads(v)
+        except json.JSONDecodeError:
+            return v
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def read_episode(group: h5py.Group, keys: Iterable[str] | None = None) -> Episode:
+    obs_keys = list(keys) if keys is not None else list(group["obs"].keys())
+    return Episode(
+        actions=group["actions"][()],
+        rewards=group["rewards"][()],
+        dones=group["dones"][()],
+        states=group["states"][()] if "states" in group else None,
+        obs={k: group["obs"][k][()] for k in obs_keys},
+        attrs={k: _decode_attr(v) for k, v in group.attrs.items()},
+    )
+
+
+def demo_keys(f: h5py.File) -> list[str]:
+    """Demo group names in numeric order (demo_2 before demo_10)."""
+    names = [k for k in f["data"].keys() if _DEMO_RE.match(k)]
+    return sorted(names, key=lambda k: int(_DEMO_RE.match(k).group(1)))
+
+
+def open_dataset(path: str | os.PathLike) -> h5py.File:
+    """Open a demonstration file read-only, with errors that say what is wrong."""
+    p = Path(path)
+    if not p.exists():
+        raise DatasetError(f"dataset {p} does not exist; collect one with `python datagen/collect.py --out {p} ...`")
+    try:
+        f = h5py.File(p, "r")
+    except OSError as e:
+        raise DatasetError(
+            f"{p} is not a readable HDF5 file ({e}); it may be truncated or corrupt. Re-collect it, "
+            "or restore it from a copy."
+        ) from e
+    if "data" not in f or "stamp_ms_format" not in f["data"].attrs:
+        f.close()
+        raise DatasetError(
+            f"{p} is HDF5 but not a stamp-ms dataset (no data group with stamp_ms_format); "
+            "convert DP3 zarr data with `python datagen/convert.py`."
+        )
+    return f
+
+
+def read_info(path: str | os.PathLike) -> DatasetInfo:
+    with open_dataset(path) as f:
+        a = {k: _decode_attr(v) for k, v in f["data"].attrs.items()}
+        n = len(demo_keys(f))
+    known = {"stamp_ms_format", "suite", "task", "env_args", "config", "total"}
+    return DatasetInfo(
+        path=str(path),
+        format_version=str(a["stamp_ms_format"]),
+        suite=a.get("suite", ""),
+        task=a.get("task", ""),
+        env_args=a.get("env_args", {}),
+        config=a.get("config", {}),
+        extra={k: v for k, v in a.items() if k not in known},
+        num_demos=n,
+        total=int(a.get("total", 0)),
+    )
+
+
+def split_masks(names: list[str], valid_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """A deterministic train/valid split of demo names (at least one train demo)."""
+    n_valid = min(int(round(valid_fraction * len(names))), max(len(names) - 1, 0))
+    order = np.random.default_rng(seed).permutation(len(names))
+    valid = sorted((names[i] for i in order[:n_valid]), key=names.index)
+    return [n for n in names if n not in valid], valid
+
+
+def write_dataset(
+    path: str | os.PathLike,
+    demos: Iterable[h5py.Group | Episode],
+    *,
+    suite: str,
+    task: str,
+    env_args: dict[str, Any],
+    config: dict[str, Any],
+    extra: dict[str, Any],
+    valid_fraction: float = 0.1,
+    split_seed: int = 0,
+) -> int:
+    """Write a complete file atomically from demos: existing groups (copied, not re-encoded) or Episodes.
+
+    Returns the number of demos. The file appears at `path` only once it is complete.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            names: list[str] = []
+            total = 0
+            for demo in demos:
+                name = f"demo_{len(names)}"
+                if isinstance(demo, Episode):
+                    write_episode(data.create_group(name), demo)
+                else:
+                    demo.file.copy(demo, data, name=name)
+                total += int(data[name].attrs["num_samples"])
+                names.append(name)
+            data.attrs["total"] = total
+            data.attrs["env_args"] = json.dumps(env_args)
+            data.attrs["stamp_ms_format"] = FORMAT_VERSION
+            data.attrs["suite"] = suite
+            data.attrs["task"] = task
+            data.attrs["config"] = json.dumps(config)
+            for k, v in extra.items():
+                data.attrs[k] = _attr(v)
+            train, valid = split_masks(names, valid_fraction, split_seed)
+            mask = f.create_group("mask")
+            mask.create_dataset("train", data=np.array(train, dtype="S"))
+            mask.create_dataset("valid", data=np.array(valid, dtype="S"))
+            f.flush()
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return len(names)
