@@ -1,0 +1,103 @@
+"""Training batches built from contiguous stretches of an episode (frame sharing).
+
+STAMP encodes T_o = 8 frames per window; consecutive windows share 7 of them.
+A stretch of L consecutive windows needs only L + T_o - 1 distinct frames, so
+each item carries its frames once plus `frame_index` (L, T_o) into them; the
+policy encodes every frame once per batch. Windows, padding and values are
+exactly those of `WindowDataset` (tested).
+
+`EpochBatches` fixes the order: epoch e's permutation comes from (seed, e),
+every global batch holds `stretches_per_batch` stretches and each DDP rank
+takes its equal share, so a run is a pure function of its seed and resumes
+exactly from any step.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import Sampler
+
+from stamp_ms.data.window_dataset import WindowConfig, WindowDataset, window_indices
+
+
+class StretchDataset(WindowDataset):
+    def __init__(self, path: str | os.PathLike, cfg: WindowConfig = WindowConfig(), split: str | None = "train", stretch: int = 16) -> None:
+        super().__init__(path, cfg, split)
+        if stretch < 1:
+            raise ValueError(f"stretch must be >= 1, got {stretch}")
+        self.stretch = stretch
+        self.stretches = []
+        for d, n in enumerate(self.lengths):
+            L = min(stretch, n)
+            self.stretches += [(d, min(s, n - L), L) for s in range(0, n, L)]
+
+    def __len__(self) -> int:
+        return len(self.stretches)
+
+    @property
+    def num_windows(self) -> int:
+        return sum(L for _, _, L in self.stretches)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        d, t0, L = self.stretches[i]
+        g = self._h5()[f"data/{self.demos[d]}"]
+        n, T_o = self.lengths[d], self.cfg.obs_horizon
+        lo, hi = max(0, t0 - T_o + 1), t0 + L
+        out: dict[str, np.ndarray] = {f"frame_{k}": g["obs"][k][lo:hi] for k in self.cfg.obs_keys}
+        out["frame_timesteps"] = np.arange(lo, hi, dtype=np.int64)
+        idx = [window_indices(t, n, self.cfg) for t in range(t0, t0 + L)]
+        out["frame_index"] = np.stack([w["frames"] - lo for w in idx])
+        a_lo = max(0, t0 - self.cfg.past_actions)
+        a_hi = min(n, t0 + L - 1 + self.cfg.action_horizon)
+        acts = g["actions"][a_lo:a_hi]
+        past = np.stack([acts[w["past"] - a_lo] for w in idx]) if self.cfg.past_actions else np.zeros((L, 0, acts.shape[1]), np.float32)
+        valid = np.stack([w["past_valid"] for w in idx])
+        out["past_actions"] = np.where(valid[..., None], past, 0.0).astype(np.float32)
+        out["past_action_mask"] = valid
+        out["actions"] = np.stack([acts[w["future"] - a_lo] for w in idx]).astype(np.float32)
+        out["action_pad"] = np.stack([w["future_pad"] for w in idx])
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
+
+
+def collate_stretches(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Concatenate stretches into one batch; frame indices are offset into the joint frame list."""
+    out: dict[str, torch.Tensor] = {}
+    offsets = np.cumsum([0] + [len(it["frame_timesteps"]) for it in items[:-1]])
+    for k in items[0]:
+        if k == "frame_index":
+            out[k] = torch.cat([it[k] + int(off) for it, off in zip(items, offsets)])
+        else:
+            out[k] = torch.cat([it[k] for it in items])
+    return out
+
+
+class EpochBatches(Sampler[list[int]]):
+    """Deterministic global batches of stretch indices; this rank's share of each."""
+
+    def __init__(self, num_items: int, stretches_per_batch: int, seed: int, rank: int = 0, world_size: int = 1) -> None:
+        if stretches_per_batch % world_size:
+            raise ValueError(f"{stretches_per_batch} stretches per batch do not split evenly over {world_size} processes")
+        if num_items < stretches_per_batch:
+            raise ValueError(f"the training set has {num_items} stretches, fewer than one batch ({stretches_per_batch}); "
+                             "lower --batch-size or --stretch, or collect more episodes")
+        self.n, self.per_batch, self.seed = num_items, stretches_per_batch, seed
+        self.rank, self.world = rank, world_size
+        self.epoch, self.start = 0, 0
+
+    def set_epoch(self, epoch: int, start_batch: int = 0) -> None:
+        self.epoch, self.start = epoch, start_batch
+
+    def __len__(self) -> int:
+        return self.n // self.per_batch - self.start
+
+    def __iter__(self) -> Iterator[list[int]]:
+        g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+        order = torch.randperm(self.n, generator=g).tolist()
+        share = self.per_batch // self.world
+        for b in range(self.start, self.n // self.per_batch):
+            batch = order[b * self.per_batch:(b + 1) * self.per_batch]
+            yield batch[self.rank * share:(self.rank + 1) * share]

@@ -1,0 +1,284 @@
+"""The training loop: AdamW + cosine warm-up, EMA teacher, frame-shared batches, checkpoints, logs, DDP.
+
+A run is a pure function of its seed: the batch order comes from (seed, epoch)
+and the noise of each global batch from (seed, step), drawn in full on every
+process and sliced per rank. So `--resume` continues exactly, and DDP over W
+processes trains like one process on the same global batch.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from stamp_ms.data import MinMaxNormalizer, WindowConfig, WindowDataset, read_info
+from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
+from stamp_ms.errors import StampError
+from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
+
+CKPT_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: str
+    out: str
+    epochs: int = 3000
+    steps: int | None = None  # overrides epochs
+    batch_size: int = 128  # windows per global batch
+    stretch: int = 16  # consecutive windows per stretch (frame sharing)
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    grad_clip: float = 1.0
+    seed: int = 0
+    device: str = "cpu"
+    num_workers: int = 0
+    save_every: int = 1000  # steps between latest.pt writes (and at every epoch end)
+    eval_every: int = 200  # epochs between evaluations
+    log_every: int = 10  # steps between scalar logs
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class TrainState:
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    best_metric: float = math.inf
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed(device: str) -> tuple[int, int]:
+    """Join the process group that torchrun describes in the environment (a no-op without torchrun)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return _dist_info()
+
+
+def held_out_action_error(policy: Policy, data: str, cfg: PolicyConfig, max_windows: int = 512, seed: int = 0) -> dict[str, float]:
+    """Mean squared action error (data units) of one-shot predictions on mask/valid windows."""
+    ds = WindowDataset(data, WindowConfig(cfg.obs_horizon, cfg.past_actions, cfg.action_horizon), split="valid")
+    if len(ds) == 0:
+        return {}
+    idx = np.random.default_rng(seed).permutation(len(ds))[:max_windows]
+    loader = DataLoader(torch.utils.data.Subset(ds, idx.tolist()), batch_size=64)
+    device = next(policy.parameters()).device
+    g = torch.Generator(device=device).manual_seed(seed)
+    se, n = 0.0, 0
+    for batch in loader:
+        batch = {k: v.to(device) for k, v in batch.items()}
+        pred = policy.predict_action(batch, generator=g)
+        se += ((pred - batch["actions"]) ** 2).mean(dim=(1, 2)).sum().item()
+        n += len(pred)
+    return {"val_action_mse": se / n}
+
+
+EvalHook = Callable[[Policy, int], dict[str, float]]
+
+
+class Trainer:
+    def __init__(self, tcfg: TrainConfig, pcfg: PolicyConfig, eval_hook: EvalHook | None = None) -> None:
+        self.tcfg, self.rank, self.world = tcfg, *init_distributed(tcfg.device)
+        self.device = torch.device(tcfg.device if not tcfg.device.startswith("cuda") else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+        self.info = read_info(tcfg.data)
+        wcfg = WindowConfig(pcfg.obs_horizon, pcfg.past_actions, pcfg.action_horizon)
+        self.dataset = StretchDataset(tcfg.data, wcfg, split="train", stretch=tcfg.stretch)
+        if len(self.dataset.demos) == 0:
+            raise StampError(f"{tcfg.data} has no demos in mask/train")
+        actions, states = self.dataset.all_actions(), self.dataset.all_obs("agent_pos")
+        with self.dataset._h5() as f:
+            num_points = f[f"data/{self.dataset.demos[0]}/obs/point_cloud"].shape[1]
+        self.dataset._file = None
+        pcfg = PolicyConfig.from_dict({**pcfg.to_dict(), "action_dim": actions.shape[1], "state_dim": states.shape[1], "num_points": num_points})
+        self.pcfg = pcfg
+        torch.manual_seed(tcfg.seed)  # initial weights
+        self.policy = make_policy(pcfg, MinMaxNormalizer.fit(actions), MinMaxNormalizer.fit(states)).to(self.device)
+        self.ema = EMA(self.policy, pcfg.ema_power, pcfg.ema_max_decay)
+        self.model = DistributedDataParallel(self.policy) if self.world > 1 else self.policy
+        self.opt = torch.optim.AdamW(self.policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
+        if tcfg.batch_size % tcfg.stretch:
+            raise StampError(f"--batch-size {tcfg.batch_size} must be a multiple of --stretch {tcfg.stretch}")
+        self.batches = EpochBatches(len(self.dataset), tcfg.batch_size // tcfg.stretch, tcfg.seed, self.rank, self.world)
+        self.steps_per_epoch = len(self.batches)
+        self.total_steps = tcfg.steps if tcfg.steps else tcfg.epochs * self.steps_per_epoch
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)
+        self.state = TrainState()
+        self.eval_hook = eval_hook or (lambda policy, epoch: held_out_action_error(policy, tcfg.data, pcfg, seed=tcfg.seed))
+        self.out = Path(tcfg.out)
+        self._writer = None
+
+    def _lr_factor(self, step: int) -> float:
+        w = self.tcfg.warmup_steps
+        if step < w:
+            return (step + 1) / w
+        progress = (step - w) / max(1, self.total_steps - w)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+    # ---- checkpoints ----------------------------------------------------
+    def checkpoint(self) -> dict[str, Any]:
+        return {
+            "format": CKPT_FORMAT,
+            "policy_config": self.pcfg.to_dict(),
+            "train_config": self.tcfg.to_dict(),
+            "dataset": {"path": self.info.path, "suite": self.info.suite, "task": self.info.task, "env_args": self.info.env_args,
+                        "config": self.info.config, "num_demos": self.info.num_demos},
+            "model": self.policy.state_dict(),
+            "ema": self.ema.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "state": asdict(self.state),
+        }
+
+    def save(self, name: str) -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out / name
+        tmp = path.with_name(f".{name}.tmp")
+        torch.save(self.checkpoint(), tmp)
+        os.replace(tmp, path)
+        return path
+
+    def load(self, path: str | os.PathLike) -> None:
+        ck = load_checkpoint(path)
+        if ck["policy_config"] != self.pcfg.to_dict():
+            diffs = [k for k in ck["policy_config"] if ck["policy_config"][k] != self.pcfg.to_dict().get(k)]
+            raise StampError(f"{path} was trained with another policy config (differs in {diffs}); resume with the same options")
+        self.policy.load_state_dict(ck["model"])
+        self.ema.load_state_dict(ck["ema"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.sched.load_state_dict(ck["scheduler"])
+        self.state = TrainState(**ck["state"])
+
+    # ---- logging --------------------------------------------------------
+    def _log(self, scalars: dict[str, float]) -> None:
+        if self.rank != 0:
+            return
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.out / "tb"))
+        for k, v in scalars.items():
+            self._writer.add_scalar(k, v, self.state.step)
+        with open(self.out / "metrics.jsonl", "a") as fh:
+            fh.write(json.dumps({"step": self.state.step, "epoch": self.state.epoch, **scalars}) + "\n")
+
+    # ---- the loop -------------------------------------------------------
+    def global_noise(self, step: int, global_batch: int):
+        g = torch.Generator().manual_seed(self.tcfg.seed * 1_000_003 + step)
+        return self.policy.draw_noise(global_batch, g)
+
+    def train(self, progress: bool = True) -> TrainState:
+        tcfg, st = self.tcfg, self.state
+        self.out.mkdir(parents=True, exist_ok=True)
+        bar = tqdm(total=self.total_steps, initial=st.step, disable=not progress or self.rank != 0, dynamic_ncols=True, desc=self.pcfg.policy)
+        use_amp = self.device.type == "cuda"
+        t_log, n_log = time.perf_counter(), 0
+        while st.step < self.total_steps:
+            self.batches.set_epoch(st.epoch, st.batch_in_epoch)
+            loader = DataLoader(self.dataset, batch_sampler=self.batches, collate_fn=collate_stretches,
+                                num_workers=tcfg.num_workers, persistent_workers=False)
+            for batch in loader:
+                batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+                B = len(batch["actions"])
+                noise = self.global_noise(st.step, B * self.world).slice(slice(self.rank * B, (self.rank + 1) * B))
+                noise = type(noise)(noise.a0.to(self.device), noise.u.to(self.device), noise.reveal.to(self.device))
+                with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+                    loss, logs = self.model_loss(batch, noise)
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), tcfg.grad_clip).item()
+                self.opt.step()
+                self.sched.step()
+                self.ema.update(self.policy)
+                st.step += 1
+                st.batch_in_epoch += 1
+                n_log += B * self.world
+                if st.step % tcfg.log_every == 0 or st.step == self.total_steps:
+                    dt = time.perf_counter() - t_log
+                    self._log({**{f"train/{k}": v for k, v in logs.items()}, "train/lr": self.sched.get_last_lr()[0],
+                               "train/grad_norm": gnorm, "train/samples_per_s": n_log / dt})
+                    bar.set_postfix(loss=f"{logs['loss']:.4g}", sps=f"{n_log / dt:.0f}")
+                    t_log, n_log = time.perf_counter(), 0
+                bar.update(1)
+                if st.step % tcfg.save_every == 0 and self.rank == 0:
+                    self.save("latest.pt")
+                if st.step >= self.total_steps:
+                    break
+            if st.batch_in_epoch >= self.steps_per_epoch:
+                st.epoch += 1
+                st.batch_in_epoch = 0
+                if tcfg.eval_every and st.epoch % tcfg.eval_every == 0:
+                    self.evaluate()
+                if self.rank == 0:
+                    self.save("latest.pt")
+        bar.close()
+        if not st.history or st.history[-1]["step"] != st.step:
+            self.evaluate()
+        if self.rank == 0:
+            self.save("latest.pt")
+        if self._writer is not None:
+            self._writer.close()
+        return st
+
+    def model_loss(self, batch, noise):
+        teacher = self.ema.model if self.pcfg.teacher == "ema" else None
+        if self.world > 1:  # DDP needs the forward through its wrapper
+            return self.model(batch, noise, teacher)
+        return self.policy.compute_loss(batch, noise, teacher)
+
+    def evaluate(self) -> dict[str, float]:
+        if self.rank != 0:
+            return {}
+        metrics = self.eval_hook(self.ema.model, self.state.epoch)
+        entry = {"step": self.state.step, "epoch": self.state.epoch, **metrics}
+        self.state.history.append(entry)
+        if metrics:
+            self._log({f"eval/{k}": v for k, v in metrics.items()})
+            key = "success_rate" if "success_rate" in metrics else "val_action_mse"
+            value = -metrics[key] if key == "success_rate" else metrics[key]
+            if value < self.state.best_metric:
+                self.state.best_metric = value
+                self.save("best.pt")
+        return metrics
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    p = Path(path)
+    if not p.exists():
+        raise StampError(f"checkpoint {p} does not exist")
+    try:
+        ck = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch raises several types for a damaged file
+        raise StampError(f"{p} is not a readable checkpoint ({type(e).__name__}: {e}); it may be truncated") from e
+    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT or "policy_config" not in ck:
+        raise StampError(f"{p} is not a stamp-ms checkpoint (format {CKPT_FORMAT})")
+    return ck
+
+
+def policy_from_checkpoint(path: str | os.PathLike, use_ema: bool = True) -> tuple[Policy, dict[str, Any]]:
+    ck = load_checkpoint(path)
+    cfg = PolicyConfig.from_dict(ck["policy_config"])
+    policy = make_policy(cfg)
+    policy.load_state_dict(ck["ema"]["model"] if use_ema else ck["model"])
+    return policy.eval(), ck
