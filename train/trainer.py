@@ -188,13 +188,15 @@ class Trainer:
         g = torch.Generator().manual_seed(self.tcfg.seed * 1_000_003 + step)
         return self.policy.draw_noise(global_batch, g)
 
-    def train(self, progress: bool = True) -> TrainState:
+    def train(self, progress: bool = True, stop_at: int | None = None) -> TrainState:
+        """Train to `total_steps`; `stop_at` ends early (as an interruption would) without changing the schedule."""
         tcfg, st = self.tcfg, self.state
+        end = min(self.total_steps, stop_at or self.total_steps)
         self.out.mkdir(parents=True, exist_ok=True)
         bar = tqdm(total=self.total_steps, initial=st.step, disable=not progress or self.rank != 0, dynamic_ncols=True, desc=self.pcfg.policy)
         use_amp = self.device.type == "cuda"
         t_log, n_log = time.perf_counter(), 0
-        while st.step < self.total_steps:
+        while st.step < end:
             self.batches.set_epoch(st.epoch, st.batch_in_epoch)
             loader = DataLoader(self.dataset, batch_sampler=self.batches, collate_fn=collate_stretches,
                                 num_workers=tcfg.num_workers, persistent_workers=False)
@@ -223,7 +225,7 @@ class Trainer:
                 bar.update(1)
                 if st.step % tcfg.save_every == 0 and self.rank == 0:
                     self.save("latest.pt")
-                if st.step >= self.total_steps:
+                if st.step >= end:
                     break
             if st.batch_in_epoch >= self.steps_per_epoch:
                 st.epoch += 1

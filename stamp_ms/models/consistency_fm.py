@@ -70,11 +70,12 @@ def cfm_loss(cfg: PolicyConfig, a1: torch.Tensor, noise: FlowNoise, student: Vel
     at_end = (r >= s)[:, None, None]
     f_r = torch.where(at_end, sb * a1 + (1 - sb) * a0, x_r + (sb - rb) * v_r)
 
+    # Per-sample means over the hidden entries, then the batch mean: so the loss of a batch split
+    # over DDP ranks averages to the loss of the whole batch.
     hidden = (~reveal).to(a1.dtype).expand_as(a1)
-    denom = hidden.sum().clamp_min(1.0)
-    consistency = ((f_t - f_r) ** 2 * hidden).sum() / denom
+    consistency = (((f_t - f_r) ** 2 * hidden).sum((1, 2)) / hidden.sum((1, 2)).clamp_min(1.0)).mean()
     vel_mask = hidden * (~at_end).to(a1.dtype)
-    velocity = ((v_t - v_r) ** 2 * vel_mask).sum() / vel_mask.sum().clamp_min(1.0)
+    velocity = (((v_t - v_r) ** 2 * vel_mask).sum((1, 2)) / vel_mask.sum((1, 2)).clamp_min(1.0)).mean()
     loss = consistency + cfg.cfm_alpha * velocity
     return loss, {"loss_consistency": consistency.item(), "loss_velocity": velocity.item()}
 

@@ -1,0 +1,97 @@
+"""Training throughput of stamp, flowpolicy and dp3 at the same batch and preset, in one run.
+
+  python bench/train_throughput.py [--preset small] [--batch-size 128] [--steps 10] [--device cpu|cuda] [--json out.json]
+
+Each policy trains `--steps` optimiser steps (after 2 warm-up steps) on
+synthetic clouds shaped like the real data (N points, 200-step episodes),
+with frame sharing as train/run.py uses it. Reports samples/s, step time and
+peak memory (CUDA: max allocated; CPU: peak RSS growth of this process).
+Target: STAMP's step time within 1.5x FlowPolicy's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stamp_ms.data.hdf5_format import Episode, write_dataset
+from stamp_ms.models import make_config
+from train.trainer import TrainConfig, Trainer
+
+
+def synthetic_dataset(path: Path, episodes: int, steps: int, num_points: int) -> None:
+    rng = np.random.default_rng(0)
+
+    def ep() -> Episode:
+        d = np.zeros(steps, np.uint8)
+        d[-1] = 1
+        return Episode(actions=rng.uniform(-1, 1, (steps, 4)).astype(np.float32), rewards=np.zeros(steps, np.float32), dones=d,
+                       obs={"point_cloud": rng.uniform(-0.5, 0.5, (steps, num_points, 3)).astype(np.float32),
+                            "agent_pos": rng.normal(size=(steps, 9)).astype(np.float32)})
+
+    write_dataset(path, (ep() for _ in range(episodes)), suite="synthetic", task="bench", env_args={}, config={}, extra={},
+                  valid_fraction=0.0)
+
+
+def measure(policy: str, args: argparse.Namespace, data: Path, out: Path) -> dict:
+    pcfg = make_config(policy, args.preset)
+    total = args.steps + 2
+    tcfg = TrainConfig(data=str(data), out=str(out / policy), steps=total, batch_size=args.batch_size, stretch=args.stretch,
+                       device=args.device, eval_every=0, save_every=10**9, log_every=10**9)
+    tr = Trainer(tcfg, pcfg, eval_hook=lambda p, e: {})
+    tr.train(progress=False, stop_at=2)  # warm-up: allocator, kernels
+    if args.device.startswith("cuda"):
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    tr.train(progress=False, stop_at=total)
+    if args.device.startswith("cuda"):
+        torch.cuda.synchronize()
+        peak = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+    dt = (time.perf_counter() - t0) / args.steps
+    return {"policy": policy, "step_ms": 1e3 * dt, "samples_per_s": args.batch_size / dt, "peak_mem_mib": peak,
+            "params": sum(p.numel() for p in tr.policy.parameters()), "frames_per_window": pcfg.obs_horizon}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="small")
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--stretch", type=int, default=16)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--num-points", type=int, default=1024)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "synthetic.h5"
+        synthetic_dataset(data, episodes=2, steps=200, num_points=args.num_points)
+        rows = [measure(name, args, data, Path(tmp)) for name in ("flowpolicy", "dp3", "stamp")]
+    by = {r["policy"]: r for r in rows}
+    ratio = by["stamp"]["step_ms"] / by["flowpolicy"]["step_ms"]
+    print(f"preset {args.preset}, batch {args.batch_size} windows (stretch {args.stretch}), N={args.num_points}, "
+          f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"\n{'policy':<12}{'frames/win':>11}{'params':>12}{'step ms':>10}{'samples/s':>11}{'peak MiB':>10}")
+    for r in rows:
+        print(f"{r['policy']:<12}{r['frames_per_window']:>11}{r['params'] / 1e6:>11.2f}M{r['step_ms']:>10.1f}"
+              f"{r['samples_per_s']:>11.1f}{r['peak_mem_mib']:>10.0f}")
+    print(f"\nstamp / flowpolicy step time = {ratio:.2f} (target <= 1.5: {'met' if ratio <= 1.5 else 'NOT met'})")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"rows": rows, "stamp_over_flowpolicy": ratio, "args": vars(args) | {"json": str(args.json)}}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

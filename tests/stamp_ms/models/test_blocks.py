@@ -1,0 +1,135 @@
+"""Shapes and structure of every block of the model (spec §§1-5)."""
+
+import pytest
+import torch
+
+from stamp_ms.errors import StampError
+from stamp_ms.models import make_config, make_policy
+from stamp_ms.models.action_prior import ActionPrior
+from stamp_ms.models.gated_fusion import GatedFusion
+from stamp_ms.models.memory_pyramid import MemoryPyramid
+from stamp_ms.models.obs_encoder import FrameEncoder
+from stamp_ms.models.unet1d import ConditionalUnet1D
+
+
+def fake_window(cfg, B=3, N=32):
+    T = cfg.obs_horizon
+    return {
+        "point_cloud": torch.randn(B, T, N, 3),
+        "agent_pos": torch.randn(B, T, cfg.state_dim),
+        "timesteps": torch.arange(T).repeat(B, 1) + 5,
+        "past_actions": torch.randn(B, cfg.past_actions, cfg.action_dim),
+        "past_action_mask": torch.ones(B, cfg.past_actions, dtype=torch.bool),
+        "actions": torch.rand(B, cfg.action_horizon, cfg.action_dim) * 2 - 1,
+    }
+
+
+def test_frame_encoder_shapes_and_absolute_time():
+    cfg = make_config("stamp", "tiny")
+    enc = FrameEncoder(cfg)
+    pts, st = torch.randn(6, 50, 3), torch.randn(6, cfg.state_dim)
+    out = enc(pts, st, torch.arange(6))
+    assert out.shape == (6, cfg.token_dim)
+    # the token depends on the absolute step, and only on it
+    assert not torch.allclose(enc(pts, st, torch.arange(6) + 1), out)
+    assert torch.allclose(enc(pts[2:3], st[2:3], torch.tensor([2])), out[2:3], atol=1e-6)
+    # permutation of points does not change the token (max-pool)
+    assert torch.allclose(enc(pts[:, torch.randperm(50)], st, torch.arange(6)), out, atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["algorithm1", "window3"])
+def test_pyramid_lengths_and_readout_order(variant):
+    cfg = make_config("stamp", "tiny", pyramid_variant=variant)
+    pyr = MemoryPyramid(cfg)
+    hist = torch.randn(2, 7, cfg.token_dim)
+    banks = pyr(hist)
+    assert [b.shape[1] for b in banks] == [7, 5, 3, 1]
+    reads = MemoryPyramid.readout(banks)
+    assert len(reads) == 4 and torch.equal(reads[0], hist[:, -1])  # r^(0) is o_{t-1}
+    assert all(torch.equal(r, b[:, -1]) for r, b in zip(reads, banks))
+    # element i of level l+1 depends only on elements i..i+2 of level l
+    hist2 = hist.clone()
+    hist2[:, 0] += torch.randn_like(hist2[:, 0])  # not a constant: LayerNorm would remove that
+    banks2 = pyr(hist2)
+    assert torch.allclose(banks2[1][:, 1:], banks[1][:, 1:]) and not torch.allclose(banks2[1][:, 0], banks[1][:, 0])
+    for L0, lengths in [(3, [3, 1]), (5, [5, 3, 1])]:
+        c = make_config("stamp", "tiny", obs_horizon=L0 + 1, pyramid_variant=variant)
+        assert [b.shape[1] for b in MemoryPyramid(c)(torch.randn(1, L0, c.token_dim))] == lengths
+
+
+def test_gates_lie_in_unit_interval_and_gating_off_is_plain_readout():
+    torch.manual_seed(0)
+    fusion = GatedFusion(16, 3, 32, use_gating=True)
+    o, reads = torch.randn(4, 16) * 5, [torch.randn(4, 16) * 5 for _ in range(3)]
+    assert fusion(o, reads).shape == (4, 32)
+    g = torch.stack(fusion.last_gates)
+    assert g.min() > 0 and g.max() < 1
+    off = GatedFusion(16, 3, 32, use_gating=False)
+    expected = off.proj(torch.cat([o, *reads], dim=-1))
+    assert torch.equal(off(o, reads), expected)
+
+
+def test_action_prior_and_unet_shapes():
+    prior = ActionPrior(4, 64)
+    assert prior(torch.randn(5, 4, 4)).shape == (5, 64)
+    unet = ConditionalUnet1D(4, 256, (32, 64, 128))
+    assert unet(torch.randn(5, 4, 4), torch.rand(5) * 99, torch.randn(5, 256)).shape == (5, 4, 4)
+    big = ConditionalUnet1D(4, 256, (512, 1024, 2048))
+    assert 250e6 < sum(p.numel() for p in big.parameters()) < 260e6  # "about 255M", as DP3 / FlowPolicy
+
+
+@pytest.mark.parametrize("policy", ["stamp", "flowpolicy", "dp3"])
+def test_every_policy_has_one_interface(policy):
+    cfg = make_config(policy, "tiny")
+    p = make_policy(cfg)
+    b = fake_window(cfg)
+    loss, logs = p.compute_loss(b, teacher=make_policy(cfg) if cfg.teacher == "ema" else None)
+    loss.backward()
+    assert torch.isfinite(loss) and "loss" in logs
+    a = p.predict_action(b)
+    assert a.shape == (3, cfg.action_horizon, cfg.action_dim)
+    assert p.nfe == (10 if policy == "dp3" else 1)
+    assert cfg.obs_horizon == (8 if policy == "stamp" else 2)
+
+
+@pytest.mark.parametrize("switch", ["use_pyramid", "use_gating", "use_action_prior"])
+def test_ablation_switches_build_and_run(switch):
+    cfg = make_config("stamp", "tiny", **{switch: False})
+    p = make_policy(cfg)
+    assert p.predict_action(fake_window(cfg)).shape == (3, 4, 4)
+    if switch == "use_action_prior":
+        assert p.prior is None
+
+
+def test_causality_future_frames_do_not_change_the_prediction():
+    """With frames shared across windows, the window at step t must ignore frames after t."""
+    torch.manual_seed(0)
+    cfg = make_config("stamp", "tiny")
+    p = make_policy(cfg).eval()
+    F, N = 20, 32
+    frames = {"frame_point_cloud": torch.randn(F, N, 3), "frame_agent_pos": torch.randn(F, cfg.state_dim),
+              "frame_timesteps": torch.arange(F)}
+    t = torch.arange(7, F)  # windows at steps 7..19
+    index = t[:, None] - 7 + torch.arange(8)[None, :]
+    batch = {**frames, "frame_index": index, "past_actions": torch.zeros(len(t), 4, 4),
+             "past_action_mask": torch.zeros(len(t), 4, dtype=torch.bool)}
+    cond = p.condition(batch)
+    changed = dict(batch)
+    changed["frame_point_cloud"] = batch["frame_point_cloud"].clone()
+    changed["frame_point_cloud"][12:] += 3.0  # frames at steps >= 12 change
+    cond2 = p.condition(changed)
+    assert torch.equal(cond2[: 12 - 7], cond[: 12 - 7])  # windows ending before step 12: identical
+    assert not torch.allclose(cond2[12 - 7:], cond[12 - 7:])
+
+
+def test_bad_configs_fail_early_with_clear_messages():
+    with pytest.raises(StampError, match="unknown policy"):
+        make_config("diffuser9000")
+    with pytest.raises(StampError, match="odd history"):
+        make_config("stamp", "tiny", obs_horizon=5)  # L_0 = 4
+    with pytest.raises(StampError, match="odd history"):
+        make_config("stamp", "tiny", obs_horizon=2)  # L_0 = 1
+    with pytest.raises(StampError, match="unknown preset"):
+        make_config("stamp", "huge")
+    with pytest.raises(StampError, match="teacher"):
+        make_config("stamp", "tiny", teacher="oracle")

@@ -1,0 +1,136 @@
+"""Training: frame sharing, learning, checkpoints, exact resume, DDP, errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from stamp_ms.data import WindowConfig, WindowDataset
+from stamp_ms.data.stretch_batches import StretchDataset, collate_stretches
+from stamp_ms.errors import StampError
+from stamp_ms.models import make_config, make_policy
+from tests.conftest import REPO
+from train.trainer import TrainConfig, Trainer, policy_from_checkpoint
+
+
+def trainer(data, out, policy="stamp", steps=20, batch=32, lr=1e-3, **kw):
+    pcfg = make_config(policy, "tiny", **kw.pop("model", {}))
+    tcfg = TrainConfig(data=str(data), out=str(out), steps=steps, batch_size=batch, stretch=16, lr=lr, warmup_steps=5,
+                       save_every=10**9, eval_every=0, log_every=1, **kw)
+    return Trainer(tcfg, pcfg)
+
+
+def window_batch(ds: WindowDataset, indices):
+    items = [ds[i] for i in indices]
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def test_frame_sharing_gives_the_per_window_gradient(small_dataset):
+    cfg = make_config("stamp", "tiny", teacher="stopgrad", num_points=128)
+    wcfg = WindowConfig(cfg.obs_horizon, cfg.past_actions, cfg.action_horizon)
+    stretches = StretchDataset(small_dataset, wcfg, split="train", stretch=16)
+    windows = WindowDataset(small_dataset, wcfg, split="train")
+    shared = collate_stretches([stretches[0], stretches[5]])
+    starts = [stretches.stretches[i][1] for i in (0, 5)]
+    per_window = window_batch(windows, [t0 + j for t0 in starts for j in range(16)])
+    # each frame once: 16 + up to 7 history frames per stretch, instead of 8 per window (256)
+    assert shared["frame_point_cloud"].shape[0] == sum(16 + min(7, t0) for t0 in starts) < 256
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    noise = policy.draw_noise(32, torch.Generator().manual_seed(1))
+    grads = []
+    for batch in (shared, per_window):
+        policy.zero_grad()
+        loss, _ = policy.compute_loss(batch, noise)
+        loss.backward()
+        grads.append({n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    for name in grads[0]:
+        torch.testing.assert_close(grads[0][name], grads[1][name], rtol=1e-4, atol=1e-7, msg=name)
+
+
+@pytest.mark.parametrize("policy", ["stamp", "flowpolicy", "dp3"])
+def test_loss_decreases(small_dataset, tmp_path, policy):
+    model = {"cfm_delta_t": 0.1} if policy != "dp3" else {}
+    tr = trainer(small_dataset, tmp_path / policy, policy=policy, steps=150, lr=2e-3, model=model)
+    tr.train(progress=False)
+    losses = [json.loads(line)["train/loss"] for line in open(tmp_path / policy / "metrics.jsonl") if "train/loss" in line]
+    # measured on one reach demo: last/first = 0.40 (stamp), 0.43 (flowpolicy)
+    assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:20])
+
+
+def test_tiny_stamp_overfits_one_demo_and_one_step_sampling_reproduces_it(small_dataset, tmp_path):
+    """One demo, 1000 steps (~2.5 min on 2 cores). Delta t = 0.1 instead of the spec's 0.01 so that the data
+    reaches the flow within a CPU test's budget: the data enters the consistency loss only through samples
+    whose r reaches a segment end, 20% of a batch instead of 2%. Measured: MSE 0.32 of the action variance."""
+    tr = trainer(small_dataset, tmp_path / "fit", steps=1000, lr=2e-3, model={"cfm_delta_t": 0.1}, seed=0)
+    tr.train(progress=False)
+    ds = WindowDataset(small_dataset, WindowConfig(8, 4, 4), split="train")
+    b = window_batch(ds, range(len(ds)))
+    policy = tr.ema.model
+    assert policy.nfe == 1
+    pred = policy.predict_action(b, generator=torch.Generator().manual_seed(0))
+    moving = (b["actions"].amax((0, 1)) - b["actions"].amin((0, 1))) > 1e-6
+    err = ((pred - b["actions"]) ** 2)[..., moving].mean().item()
+    spread = b["actions"][..., moving].var().item()
+    # the one-step samples explain at least half of the demo's action variance
+    assert err < 0.5 * spread, f"action MSE {err:.4g} vs action variance {spread:.4g}"
+
+
+def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
+    full = trainer(small_dataset, tmp_path / "full", steps=12)
+    full.train(progress=False)
+    half = trainer(small_dataset, tmp_path / "half", steps=12)
+    half.train(progress=False, stop_at=6)  # as if killed after step 6
+    resumed = trainer(small_dataset, tmp_path / "half", steps=12)
+    resumed.load(tmp_path / "half" / "latest.pt")
+    assert resumed.state.step == 6
+    resumed.train(progress=False)
+    for (n, a), b in zip(full.policy.state_dict().items(), resumed.policy.state_dict().values()):
+        assert torch.equal(a, b), n
+    losses = lambda p: [json.loads(x)["train/loss"] for x in open(p / "metrics.jsonl") if "train/loss" in x]  # noqa: E731
+    assert losses(tmp_path / "full")[6:] == losses(tmp_path / "half")[6:12]
+    # the checkpoint alone rebuilds the EMA policy, normalisers and configs included
+    policy, ck = policy_from_checkpoint(tmp_path / "full" / "latest.pt")
+    assert ck["dataset"]["task"] == "reach-v3" and ck["train_config"]["steps"] == 12
+    ds = WindowDataset(small_dataset, WindowConfig(8, 4, 4), split="valid")
+    b = window_batch(ds, range(8))
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    assert torch.equal(policy.predict_action(b, generator=g()), full.ema.model.predict_action(b, generator=g()))
+
+
+def test_ddp_with_two_gloo_processes_matches_one_process(small_dataset, tmp_path):
+    args = ["--data", str(small_dataset), "--preset", "tiny", "--steps", "4", "--batch-size", "32", "--eval-every", "0", "--lr", "1e-3"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    single = subprocess.run([sys.executable, "train/run.py", *args, "--out", str(tmp_path / "one")], cwd=REPO,
+                            capture_output=True, text=True, env=env, timeout=600)
+    assert single.returncode == 0, single.stderr[-2000:]
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+                          "train/run.py", *args, "--out", str(tmp_path / "two")], cwd=REPO, capture_output=True, text=True,
+                         env=env, timeout=600)
+    assert ddp.returncode == 0, ddp.stderr[-2000:]
+    a = torch.load(tmp_path / "one" / "latest.pt", weights_only=False)
+    b = torch.load(tmp_path / "two" / "latest.pt", weights_only=False)
+    assert a["state"]["step"] == b["state"]["step"] == 4
+    for name in a["model"]:
+        torch.testing.assert_close(a["model"][name], b["model"][name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_cli_errors_are_clear(small_dataset, tmp_path):
+    run = lambda *a: subprocess.run([sys.executable, "train/run.py", *map(str, a)], cwd=REPO, capture_output=True, text=True)  # noqa: E731
+    r = run("--data", small_dataset, "--policy", "nope")
+    assert r.returncode == 2 and "invalid choice" in r.stderr
+    r = run("--data", small_dataset, "--history", "4", "--preset", "tiny", "--out", tmp_path / "x")
+    assert r.returncode == 2 and "odd history" in r.stderr and "Traceback" not in r.stderr
+    bad = tmp_path / "bad.h5"
+    bad.write_text("nope")
+    r = run("--data", bad, "--preset", "tiny", "--out", tmp_path / "y")
+    assert r.returncode == 2 and "corrupt" in r.stderr
+    r = run("--data", small_dataset, "--policy", "dp3", "--no-pyramid", "--out", tmp_path / "z")
+    assert r.returncode == 2 and "ablations" in r.stderr
+    with pytest.raises(StampError, match="multiple of --stretch"):
+        trainer(small_dataset, tmp_path / "w", batch=20)
