@@ -23,6 +23,8 @@ test: setup
 demo: setup
 	$(PY) datagen/collect.py --suite metaworld --task button-press --episodes 10 --workers 2 --out runs/demo/button-press.h5
 	$(PY) datagen/inspect.py runs/demo/button-press.h5 --render runs/demo/button-press.png
+	$(PY) train/run.py --data runs/demo/button-press.h5 --policy stamp --preset tiny --steps 150 --batch-size 64 \
+	    --lr 1e-3 --eval-every 0 --out runs/demo/stamp $(if $(wildcard runs/demo/stamp/latest.pt),--resume)
 
 bench: setup
 	$(PY) bench/datagen.py --json runs/bench/datagen.json

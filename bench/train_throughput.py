@@ -4,8 +4,9 @@
 
 Each policy trains `--steps` optimiser steps (after 2 warm-up steps) on
 synthetic clouds shaped like the real data (N points, 200-step episodes),
-with frame sharing as train/run.py uses it. Reports samples/s, step time and
-peak memory (CUDA: max allocated; CPU: peak RSS growth of this process).
+with frame sharing as train/run.py uses it, each policy in a fresh process.
+Reports samples/s, step time and peak memory (CUDA: max allocated; CPU: the
+process's peak resident set size).
 Target: STAMP's step time within 1.5x FlowPolicy's.
 """
 
@@ -17,6 +18,8 @@ import resource
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -51,14 +54,13 @@ def measure(policy: str, args: argparse.Namespace, data: Path, out: Path) -> dic
     if args.device.startswith("cuda"):
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
     tr.train(progress=False, stop_at=total)
     if args.device.startswith("cuda"):
         torch.cuda.synchronize()
         peak = torch.cuda.max_memory_allocated() / 2**20
     else:
-        peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     dt = (time.perf_counter() - t0) / args.steps
     return {"policy": policy, "step_ms": 1e3 * dt, "samples_per_s": args.batch_size / dt, "peak_mem_mib": peak,
             "params": sum(p.numel() for p in tr.policy.parameters()), "frames_per_window": pcfg.obs_horizon}
@@ -77,7 +79,10 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "synthetic.h5"
         synthetic_dataset(data, episodes=2, steps=200, num_points=args.num_points)
-        rows = [measure(name, args, data, Path(tmp)) for name in ("flowpolicy", "dp3", "stamp")]
+        rows = []
+        for name in ("flowpolicy", "dp3", "stamp"):  # a fresh process each, so peak memory is its own
+            with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+                rows.append(pool.submit(measure, name, args, data, Path(tmp)).result())
     by = {r["policy"]: r for r in rows}
     ratio = by["stamp"]["step_ms"] / by["flowpolicy"]["step_ms"]
     print(f"preset {args.preset}, batch {args.batch_size} windows (stretch {args.stretch}), N={args.num_points}, "
