@@ -27,6 +27,7 @@ from stamp_ms.data import MinMaxNormalizer, WindowConfig, WindowDataset, read_in
 from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
 from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
+from stamp_ms.models.consistency_fm import FlowNoise
 
 CKPT_FORMAT = 1
 
@@ -108,9 +109,7 @@ class Trainer:
         if len(self.dataset.demos) == 0:
             raise StampError(f"{tcfg.data} has no demos in mask/train")
         actions, states = self.dataset.all_actions(), self.dataset.all_obs("agent_pos")
-        with self.dataset._h5() as f:
-            num_points = f[f"data/{self.dataset.demos[0]}/obs/point_cloud"].shape[1]
-        self.dataset._file = None
+        num_points = self.dataset.obs_shape("point_cloud")[0]
         pcfg = PolicyConfig.from_dict({**pcfg.to_dict(), "action_dim": actions.shape[1], "state_dim": states.shape[1], "num_points": num_points})
         self.pcfg = pcfg
         torch.manual_seed(tcfg.seed)  # initial weights
@@ -184,7 +183,8 @@ class Trainer:
             fh.write(json.dumps({"step": self.state.step, "epoch": self.state.epoch, **scalars}) + "\n")
 
     # ---- the loop -------------------------------------------------------
-    def global_noise(self, step: int, global_batch: int):
+    def global_noise(self, step: int, global_batch: int) -> FlowNoise:
+        """Every random draw of global batch `step`, identical on every rank (each slices its share)."""
         g = torch.Generator().manual_seed(self.tcfg.seed * 1_000_003 + step)
         return self.policy.draw_noise(global_batch, g)
 
@@ -203,8 +203,7 @@ class Trainer:
             for batch in loader:
                 batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
                 B = len(batch["actions"])
-                noise = self.global_noise(st.step, B * self.world).slice(slice(self.rank * B, (self.rank + 1) * B))
-                noise = type(noise)(noise.a0.to(self.device), noise.u.to(self.device), noise.reveal.to(self.device))
+                noise = self.global_noise(st.step, B * self.world).slice(slice(self.rank * B, (self.rank + 1) * B)).to(self.device)
                 with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
                     loss, logs = self.model_loss(batch, noise)
                 self.opt.zero_grad(set_to_none=True)

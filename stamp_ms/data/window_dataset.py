@@ -107,6 +107,10 @@ class WindowDataset(Dataset):
         demo, t = self.index[i]
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.read_window(demo, t).items()}
 
+    def obs_shape(self, key: str) -> tuple[int, ...]:
+        """Shape of one frame of obs/`key` (e.g. (N, 3) for point_cloud)."""
+        return tuple(self._h5()[f"data/{self.demos[0]}/obs/{key}"].shape[1:])
+
     def all_actions(self) -> np.ndarray:
         """Every action of the selected demos, for fitting the normaliser."""
         f = self._h5()

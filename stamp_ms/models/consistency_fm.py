@@ -44,6 +44,9 @@ class FlowNoise:
     def slice(self, sl: slice) -> "FlowNoise":
         return FlowNoise(self.a0[sl], self.u[sl], self.reveal[sl])
 
+    def to(self, device: str | torch.device) -> "FlowNoise":
+        return FlowNoise(self.a0.to(device), self.u.to(device), self.reveal.to(device))
+
 
 def segment_end(t: torch.Tensor, segments: int) -> torch.Tensor:
     return torch.ceil(t * segments).clamp(1, segments) / segments
