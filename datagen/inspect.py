@@ -20,7 +20,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from datagen.cli_common import run_main  # noqa: E402
-from stamp_ms.data.hdf5_format import demo_keys, open_dataset  # noqa: E402
+from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset  # noqa: E402
 from stamp_ms.errors import DatasetError  # noqa: E402
 
 
@@ -39,7 +39,7 @@ def summarize(path: Path) -> dict:
     with open_dataset(path) as f:
         data = f["data"]
         keys = demo_keys(f)
-        attrs = {k: data.attrs[k] for k in data.attrs}
+        meta = {k: decode_attr(v) for k, v in data.attrs.items()}
         demos = []
         ranges: dict[str, list] = {}
         shapes: dict[str, tuple] = {}
@@ -64,7 +64,6 @@ def summarize(path: Path) -> dict:
                 old = ranges.get(name, [lo, hi])
                 ranges[name] = [min(old[0], lo), max(old[1], hi)]
         masks = {m: len(f[f"mask/{m}"]) for m in f["mask"]} if "mask" in f else {}
-    meta = {k: (json.loads(v) if isinstance(v, str) and v[:1] in "[{" else v) for k, v in attrs.items()}
     return {
         "file": str(path),
         "format": meta.get("stamp_ms_format"),

@@ -106,7 +106,8 @@ def write_episode(group: h5py.Group, ep: Episode) -> None:
         group.attrs[k] = _attr(v)
 
 
-def _decode_attr(v: Any) -> Any:
+def decode_attr(v: Any) -> Any:
+    """An attribute as written by this module: JSON strings back to objects, numpy scalars to Python."""
     if isinstance(v, bytes):
         v = v.decode()
     if isinstance(v, str) and (v == "null" or (v[:1] and v[:1] in "[{")):
@@ -127,7 +128,7 @@ def read_episode(group: h5py.Group, keys: Iterable[str] | None = None) -> Episod
         dones=group["dones"][()],
         states=group["states"][()] if "states" in group else None,
         obs={k: group["obs"][k][()] for k in obs_keys},
-        attrs={k: _decode_attr(v) for k, v in group.attrs.items()},
+        attrs={k: decode_attr(v) for k, v in group.attrs.items()},
     )
 
 
@@ -160,7 +161,7 @@ def open_dataset(path: str | os.PathLike) -> h5py.File:
 
 def read_info(path: str | os.PathLike) -> DatasetInfo:
     with open_dataset(path) as f:
-        a = {k: _decode_attr(v) for k, v in f["data"].attrs.items()}
+        a = {k: decode_attr(v) for k, v in f["data"].attrs.items()}
         n = len(demo_keys(f))
     known = {"stamp_ms_format", "suite", "task", "env_args", "config", "total"}
     return DatasetInfo(
