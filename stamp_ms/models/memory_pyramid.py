@@ -9,6 +9,7 @@ Each level has its own weights; the read-out is the last element of every level.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from stamp_ms.models.config import PolicyConfig
@@ -28,7 +29,15 @@ class CrossAttentionBlock(nn.Module):
     def forward(self, query: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         # query (B, 1, D), context (B, C, D) -> (B, 1, D)
         kv = self.norm_kv(context)
-        x = query + self.attn(self.norm_q(query), kv, kv, need_weights=False)[0]
+        if context.shape[1] == 1:
+            # Softmax over a single key is exactly 1: the attention is out_proj(v_proj(context)).
+            # Same weights and result as nn.MultiheadAttention, without its per-call overhead.
+            D = kv.shape[-1]
+            v = F.linear(kv, self.attn.in_proj_weight[2 * D:], self.attn.in_proj_bias[2 * D:])
+            attended = self.attn.out_proj(v)
+        else:
+            attended = self.attn(self.norm_q(query), kv, kv, need_weights=False)[0]
+        x = query + attended
         return x + self.mlp(self.norm_mlp(x))
 
 

@@ -68,13 +68,15 @@ class Policy(nn.Module):
         if not self.is_stamp:
             return tokens.flatten(1)
         o_now, history = tokens[:, -1], tokens[:, :-1]
-        if self.pyramid is not None:
-            readouts = MemoryPyramid.readout(self.pyramid(history))
-        else:
-            readouts = [history[:, -1]]  # pyramid off: the bottom bank's newest element only
+        banks = self.pyramid(history) if self.pyramid is not None else [history]
+        return self.condition_from_memory(o_now, banks, batch)
+
+    def condition_from_memory(self, o_now: torch.Tensor, banks: list[torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """STAMP's condition from the current token and the memory banks (bottom first); streaming calls this too."""
+        readouts = MemoryPyramid.readout(banks)  # pyramid off: the bottom bank's newest element only
         parts = [self.fusion(o_now, readouts)]
         if self.prior is not None:
-            past = self.action_norm.normalize(batch["past_actions"]) * batch["past_action_mask"][..., None].to(tokens.dtype)
+            past = self.action_norm.normalize(batch["past_actions"]) * batch["past_action_mask"][..., None].to(o_now.dtype)
             parts.append(self.prior(past))  # missing past actions are zeros in normalised units
         return self.cond_net(torch.cat(parts, dim=-1))
 
@@ -114,12 +116,16 @@ class Policy(nn.Module):
 
     # ---- inference ------------------------------------------------------
     @torch.no_grad()
-    def predict_action(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict_action(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                       noise: torch.Tensor | None = None) -> torch.Tensor:
         """obs: point_cloud (B, T_o, N, 3), agent_pos (B, T_o, D_s), timesteps (B, T_o), past_actions (B, k_a, D_a),
-        past_action_mask (B, k_a) -> actions (B, H, D_a) in the data's units."""
-        cond = self.condition(obs)
+        past_action_mask (B, k_a) -> actions (B, H, D_a) in the data's units. `noise`: the initial a_0, if given."""
+        return self.sample_actions(self.condition(obs), generator, noise)
+
+    @torch.no_grad()
+    def sample_actions(self, cond: torch.Tensor, generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
         B = cond.shape[0]
-        x = torch.randn(B, self.cfg.action_horizon, self.cfg.action_dim, generator=generator, device=cond.device)
+        x = noise if noise is not None else torch.randn(B, self.cfg.action_horizon, self.cfg.action_dim, generator=generator, device=cond.device)
         if self.scheduler is not None:
             a = ddim_sample(self.scheduler, self.cfg.inference_steps, lambda x, t: self.unet(x, t, cond), x)
         else:
