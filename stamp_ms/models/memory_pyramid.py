@@ -9,32 +9,37 @@ Each level has its own weights; the read-out is the last element of every level.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from stamp_ms.models.config import PolicyConfig
 
 
 class CrossAttentionBlock(nn.Module):
-    """Pre-LN multi-head cross-attention with a residual to the query, then an MLP (a decoder block)."""
+    """Pre-LN multi-head cross-attention with a residual to the query, then an MLP (a decoder block).
 
-    def __init__(self, dim: int, heads: int) -> None:
+    With `context_len == 1` (Algorithm 1) softmax over the single key is exactly 1, so the attention is
+    out_proj(v_proj(LN(context))) whatever the query: the block is built as that map (spec §2's note),
+    without query/key projections that could never receive a gradient.
+    """
+
+    def __init__(self, dim: int, heads: int, context_len: int) -> None:
         super().__init__()
-        self.norm_q = nn.LayerNorm(dim)
+        self.single_key = context_len == 1
         self.norm_kv = nn.LayerNorm(dim)
-        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        if self.single_key:
+            self.value = nn.Linear(dim, dim)
+            self.out = nn.Linear(dim, dim)
+        else:
+            self.norm_q = nn.LayerNorm(dim)
+            self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
 
     def forward(self, query: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         # query (B, 1, D), context (B, C, D) -> (B, 1, D)
         kv = self.norm_kv(context)
-        if context.shape[1] == 1:
-            # Softmax over a single key is exactly 1: the attention is out_proj(v_proj(context)).
-            # Same weights and result as nn.MultiheadAttention, without its per-call overhead.
-            D = kv.shape[-1]
-            v = F.linear(kv, self.attn.in_proj_weight[2 * D:], self.attn.in_proj_bias[2 * D:])
-            attended = self.attn.out_proj(v)
+        if self.single_key:
+            attended = self.out(self.value(kv))
         else:
             attended = self.attn(self.norm_q(query), kv, kv, need_weights=False)[0]
         x = query + attended
@@ -48,10 +53,10 @@ class PyramidLevel(nn.Module):
         super().__init__()
         self.variant = variant
         if variant == "algorithm1":
-            self.couple = CrossAttentionBlock(dim, heads)  # contextual coupling
-            self.abstract = CrossAttentionBlock(dim, heads)  # pyramidal abstraction
+            self.couple = CrossAttentionBlock(dim, heads, context_len=1)  # contextual coupling
+            self.abstract = CrossAttentionBlock(dim, heads, context_len=1)  # pyramidal abstraction
         else:
-            self.fuse = CrossAttentionBlock(dim, heads)
+            self.fuse = CrossAttentionBlock(dim, heads, context_len=3)
             self.position = nn.Parameter(torch.zeros(3, dim))
             nn.init.normal_(self.position, std=0.02)
 

@@ -112,7 +112,7 @@ def test_ddp_with_two_gloo_processes_matches_one_process(small_dataset, tmp_path
     ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
                           "train/run.py", *args, "--out", str(tmp_path / "two")], cwd=REPO, capture_output=True, text=True,
                          env=env, timeout=600)
-    assert ddp.returncode == 0, ddp.stderr[-2000:]
+    assert ddp.returncode == 0, ddp.stderr[-8000:]
     a = torch.load(tmp_path / "one" / "latest.pt", weights_only=False)
     b = torch.load(tmp_path / "two" / "latest.pt", weights_only=False)
     assert a["state"]["step"] == b["state"]["step"] == 4

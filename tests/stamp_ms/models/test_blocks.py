@@ -133,3 +133,24 @@ def test_bad_configs_fail_early_with_clear_messages():
         make_config("stamp", "huge")
     with pytest.raises(StampError, match="teacher"):
         make_config("stamp", "tiny", teacher="oracle")
+
+
+def test_single_key_block_equals_multihead_attention_with_its_value_and_output_maps():
+    """Algorithm 1's blocks attend over one context token: the map is out(value(LN(context))) + residual."""
+    from stamp_ms.models.memory_pyramid import CrossAttentionBlock
+
+    torch.manual_seed(0)
+    single, multi = CrossAttentionBlock(32, 4, context_len=1), CrossAttentionBlock(32, 4, context_len=3)
+    with torch.no_grad():  # give the multi-head block the same value/output maps and the same norms/MLP
+        multi.attn.in_proj_weight[64:] = single.value.weight
+        multi.attn.in_proj_bias[64:] = single.value.bias
+        multi.attn.out_proj.weight.copy_(single.out.weight)
+        multi.attn.out_proj.bias.copy_(single.out.bias)
+        multi.norm_kv.load_state_dict(single.norm_kv.state_dict())
+        multi.norm_mlp.load_state_dict(single.norm_mlp.state_dict())
+        multi.mlp.load_state_dict(single.mlp.state_dict())
+    q, c = torch.randn(8, 1, 32), torch.randn(8, 1, 32)
+    torch.testing.assert_close(single(q, c), multi(q, c), rtol=1e-5, atol=1e-6)
+    # every parameter of the single-key block gets a gradient (DDP requires it)
+    single(q, c).sum().backward()
+    assert all(p.grad is not None for p in single.parameters())
