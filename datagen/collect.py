@@ -23,7 +23,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from datagen.cli_common import fraction, positive_int, run_main
+from stamp_ms.cli import fraction, positive_int, run_main
 from datagen.collection import CollectConfig, PartsDir, collect
 from envs import SUITES, ObsConfig, suite_class
 from stamp_ms.errors import StampError

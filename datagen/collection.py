@@ -28,6 +28,7 @@ import numpy as np
 
 from envs import ObsConfig, PointCloudEnv, make_env
 from envs.seeding import episode_seed
+from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, write_dataset, write_episode
 from stamp_ms.errors import DatasetError, StampError
 
@@ -53,18 +54,6 @@ class CollectConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "CollectConfig":
         return cls(suite=d["suite"], task=d["task"], obs=ObsConfig(**d["obs"]), max_steps=d["max_steps"], seed=d["seed"])
-
-
-def config_differences(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
-    """Human-readable list of fields where two config dicts differ."""
-    out = []
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k), b.get(k)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += config_differences(va, vb, f"{prefix}{k}.")
-        elif va != vb:
-            out.append(f"{prefix}{k}: existing {va!r} vs requested {vb!r}")
-    return out
 
 
 def package_versions() -> dict[str, str]:

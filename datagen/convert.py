@@ -25,7 +25,7 @@ from typing import Iterator
 
 import numpy as np
 
-from datagen.cli_common import fraction, run_main
+from stamp_ms.cli import fraction, run_main
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.errors import DatasetError, StampError
 

@@ -19,7 +19,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from datagen.cli_common import run_main  # noqa: E402
+from stamp_ms.cli import run_main  # noqa: E402
 from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset  # noqa: E402
 from stamp_ms.errors import DatasetError  # noqa: E402
 

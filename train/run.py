@@ -21,7 +21,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from datagen.cli_common import positive_int, run_main  # noqa: E402
+from stamp_ms.cli import positive_int, run_main  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
 from stamp_ms.models import POLICIES, UNET_PRESETS, make_config  # noqa: E402
 from train.trainer import TrainConfig, Trainer  # noqa: E402

@@ -23,6 +23,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from stamp_ms.config_diff import config_differences
 from stamp_ms.data import MinMaxNormalizer, WindowConfig, WindowDataset, read_info
 from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
@@ -101,6 +102,8 @@ EvalHook = Callable[[Policy, int], dict[str, float]]
 
 class Trainer:
     def __init__(self, tcfg: TrainConfig, pcfg: PolicyConfig, eval_hook: EvalHook | None = None) -> None:
+        if tcfg.batch_size % tcfg.stretch:
+            raise StampError(f"--batch-size {tcfg.batch_size} must be a multiple of --stretch {tcfg.stretch}")
         self.tcfg, self.rank, self.world = tcfg, *init_distributed(tcfg.device)
         self.device = torch.device(tcfg.device if not tcfg.device.startswith("cuda") else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
         self.info = read_info(tcfg.data)
@@ -117,8 +120,6 @@ class Trainer:
         self.ema = EMA(self.policy, pcfg.ema_power, pcfg.ema_max_decay)
         self.model = DistributedDataParallel(self.policy) if self.world > 1 else self.policy
         self.opt = torch.optim.AdamW(self.policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
-        if tcfg.batch_size % tcfg.stretch:
-            raise StampError(f"--batch-size {tcfg.batch_size} must be a multiple of --stretch {tcfg.stretch}")
         self.batches = EpochBatches(len(self.dataset), tcfg.batch_size // tcfg.stretch, tcfg.seed, self.rank, self.world)
         self.steps_per_epoch = len(self.batches)
         self.total_steps = tcfg.steps if tcfg.steps else tcfg.epochs * self.steps_per_epoch
@@ -160,9 +161,10 @@ class Trainer:
 
     def load(self, path: str | os.PathLike) -> None:
         ck = load_checkpoint(path)
-        if ck["policy_config"] != self.pcfg.to_dict():
-            diffs = [k for k in ck["policy_config"] if ck["policy_config"][k] != self.pcfg.to_dict().get(k)]
-            raise StampError(f"{path} was trained with another policy config (differs in {diffs}); resume with the same options")
+        diffs = config_differences(ck["policy_config"], self.pcfg.to_dict())
+        if diffs:
+            raise StampError(f"{path} was trained with another policy config:\n  " + "\n  ".join(diffs)
+                             + "\nResume with the same options, or choose another --out.")
         self.policy.load_state_dict(ck["model"])
         self.ema.load_state_dict(ck["ema"])
         self.opt.load_state_dict(ck["optimizer"])
@@ -242,11 +244,10 @@ class Trainer:
             self._writer.close()
         return st
 
-    def model_loss(self, batch, noise):
+    def model_loss(self, batch: dict[str, torch.Tensor], noise: FlowNoise) -> tuple[torch.Tensor, dict[str, Any]]:
+        """The loss through `self.model`: the policy itself, or its DDP wrapper (Policy.forward is compute_loss)."""
         teacher = self.ema.model if self.pcfg.teacher == "ema" else None
-        if self.world > 1:  # DDP needs the forward through its wrapper
-            return self.model(batch, noise, teacher)
-        return self.policy.compute_loss(batch, noise, teacher)
+        return self.model(batch, noise, teacher)
 
     def evaluate(self) -> dict[str, float]:
         if self.rank != 0:

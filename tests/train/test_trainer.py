@@ -94,6 +94,9 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
         assert torch.equal(a, b), n
     losses = lambda p: [json.loads(x)["train/loss"] for x in open(p / "metrics.jsonl") if "train/loss" in x]  # noqa: E731
     assert losses(tmp_path / "full")[6:] == losses(tmp_path / "half")[6:12]
+    # resuming with another model config is refused, naming the field
+    with pytest.raises(StampError, match="use_gating: existing True vs requested False"):
+        trainer(small_dataset, tmp_path / "other", steps=12, model={"use_gating": False}).load(tmp_path / "full" / "latest.pt")
     # the checkpoint alone rebuilds the EMA policy, normalisers and configs included
     policy, ck = policy_from_checkpoint(tmp_path / "full" / "latest.pt")
     assert ck["dataset"]["task"] == "reach-v3" and ck["train_config"]["steps"] == 12

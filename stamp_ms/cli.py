@@ -1,4 +1,4 @@
-"""Shared command-line plumbing: clear errors instead of tracebacks for problems the user can fix."""
+"""Command-line plumbing shared by every entry point: argument types, and clear errors instead of tracebacks."""
 
 from __future__ import annotations
 
@@ -33,3 +33,6 @@ def run_main(main: Callable[[], int]) -> None:
     except StampError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        print("\ninterrupted", file=sys.stderr)
+        sys.exit(130)
