@@ -20,11 +20,18 @@ $(STAMP): pyproject.toml constraints.txt scripts/setup_system.sh
 test: setup
 	$(PY) -m pytest -q tests
 
+# The whole pipeline on 2 CPU cores in about 10 minutes: collect, train a tiny STAMP (Δt = 0.1 learns in
+# 500 CPU steps where the spec's 0.01 does not), evaluate 20 episodes in 2 worker processes, write the report.
+DEMO := runs/demo
 demo: setup
-	$(PY) datagen/collect.py --suite metaworld --task button-press --episodes 10 --workers 2 --out runs/demo/button-press.h5
-	$(PY) datagen/inspect.py runs/demo/button-press.h5 --render runs/demo/button-press.png
-	$(PY) train/run.py --data runs/demo/button-press.h5 --policy stamp --preset tiny --steps 150 --batch-size 64 \
-	    --lr 1e-3 --eval-every 0 --out runs/demo/stamp $(if $(wildcard runs/demo/stamp/latest.pt),--resume)
+	$(PY) datagen/collect.py --suite metaworld --task button-press --episodes 10 --workers 2 --out $(DEMO)/button-press.h5
+	$(PY) datagen/inspect.py $(DEMO)/button-press.h5 --render $(DEMO)/button-press.png
+	$(PY) train/run.py --data $(DEMO)/button-press.h5 --policy stamp --preset tiny --steps 500 --batch-size 64 \
+	    --lr 2e-3 --warmup-steps 50 --cfm-delta-t 0.1 --eval-every 6 --rollout-episodes 10 --rollout-envs 2 \
+	    --final-episodes 0 --out $(DEMO)/stamp $(if $(wildcard $(DEMO)/stamp/latest.pt),--resume)
+	$(PY) train/eval.py --ckpt $(DEMO)/stamp/latest.pt --episodes 20 --num-envs 2 --seed 0 \
+	    --video $(DEMO)/videos --video-episodes 3 --json $(DEMO)/eval.json
+	@echo "report: $(DEMO)/eval.json, $(DEMO)/stamp/learning_curve.png, $(DEMO)/stamp/results.json, $(DEMO)/videos/"
 
 bench: setup
 	$(PY) bench/datagen.py --json runs/bench/datagen.json

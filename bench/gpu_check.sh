@@ -21,6 +21,9 @@ for preset in paper small; do
 done
 # 3. a short real training run on the GPU (bf16 autocast), with resume
 $PY datagen/collect.py --task reach --episodes 2 --max-steps 100 --valid-fraction 0.5 --out "$OUT_DIR/reach.h5" --workers 4 2>&1 | tail -1
-$PY train/run.py --data "$OUT_DIR/reach.h5" --preset small --steps 40 --batch-size 64 --eval-every 0 --device cuda --out "$OUT_DIR/run" 2>&1 | tail -1
-$PY train/run.py --data "$OUT_DIR/reach.h5" --preset small --steps 60 --batch-size 64 --eval-every 0 --device cuda --out "$OUT_DIR/run" --resume 2>&1 | tail -1
+$PY train/run.py --data "$OUT_DIR/reach.h5" --preset small --steps 40 --batch-size 64 --eval-every 0 --rollout-episodes 0 --final-episodes 0 --device cuda --out "$OUT_DIR/run" 2>&1 | tail -1
+$PY train/run.py --data "$OUT_DIR/reach.h5" --preset small --steps 60 --batch-size 64 --eval-every 0 --rollout-episodes 0 --final-episodes 0 --device cuda --out "$OUT_DIR/run" --resume 2>&1 | tail -1
+# 4. parallel rollouts with GPU inference: 8 worker envs, one batched policy call per step
+timeout 300 $PY train/eval.py --ckpt "$OUT_DIR/run/latest.pt" --episodes 16 --num-envs 8 --max-steps 100 --device cuda --quiet \
+  --json "$OUT_DIR/eval_cuda.json" 2>&1 | tail -8
 echo "gpu_check done"

@@ -119,6 +119,10 @@ class PointCloudEnv(abc.ABC):
     def camera_pose(self) -> CameraPose: ...
 
     @abc.abstractmethod
+    def render_rgb(self) -> np.ndarray:
+        """The observation camera's colour image (H, W, 3) uint8 of the current state, upright, for videos."""
+
+    @abc.abstractmethod
     def env_args(self) -> dict[str, Any]:
         """robomimic-style `env_args`: how to rebuild this environment."""
 

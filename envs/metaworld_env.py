@@ -159,6 +159,9 @@ class MetaWorldEnv(PointCloudEnv):
     def camera_pose(self) -> CameraPose:
         return self._camera.pose(self._sim.data)
 
+    def render_rgb(self) -> np.ndarray:
+        return self._camera.render_rgb(self._sim.data, upright=True, shadows=False)  # video frames: speed over looks
+
     def env_args(self) -> dict[str, Any]:
         return {
             "env_name": self.task,

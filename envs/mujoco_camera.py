@@ -55,10 +55,17 @@ class MujocoDepthCamera:
         r.disable_depth_rendering()
         return depth
 
-    def render_rgb(self, data: mujoco.MjData) -> np.ndarray:
+    def render_rgb(self, data: mujoco.MjData, upright: bool = False, shadows: bool = True) -> np.ndarray:
+        """The colour image, pixel-aligned with `render_depth`; `upright` turns it 180 degrees when the
+        camera's image-up axis points below the horizon (MetaWorld's corner cameras), for people to look at.
+        `shadows=False` renders ~3x faster on Mesa's software rasteriser (80 -> 25 ms at 128x128)."""
         r = self._renderer
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
         r.update_scene(data, camera=self.cam_id)
-        return r.render().copy()
+        img = r.render().copy()
+        if upright and data.cam_xmat[self.cam_id].reshape(3, 3)[2, 1] < 0:  # column 1 = the camera's up axis in world
+            img = img[::-1, ::-1].copy()
+        return img
 
     def render_geom_ids(self, data: mujoco.MjData) -> np.ndarray:
         """(H*W,) id of the geom each pixel sees (-1: background), aligned with `world_points`."""

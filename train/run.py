@@ -5,8 +5,15 @@
 
 Writes to --out: latest.pt and best.pt (weights, EMA weights, optimiser and
 scheduler state, normalisers, both configs, the dataset's metadata),
-metrics.jsonl and TensorBoard logs under tb/. --resume continues latest.pt
-exactly where it stopped.
+metrics.jsonl and TensorBoard logs under tb/, learning_curve.png. --resume
+continues latest.pt exactly where it stopped.
+
+Every --eval-every epochs the EMA policy is evaluated: held-out action error
+on mask/valid and --rollout-episodes episodes in the dataset's own task
+(success rate, episode length; best.pt keeps the best success rate). At the
+end results.json gives the paper-style number (mean of the best 5 rollout
+evaluations) beside a large-sample number of the final EMA weights
+(--final-episodes), each with its episode count, and videos/ one rollout video.
 """
 
 from __future__ import annotations
@@ -22,8 +29,10 @@ import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from stamp_ms.cli import positive_int, run_main  # noqa: E402
+from stamp_ms.data import read_info  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
 from stamp_ms.models import POLICIES, UNET_PRESETS, make_config  # noqa: E402
+from train.evaluation import RolloutEvaluator, format_table, rollout_spec  # noqa: E402
 from train.trainer import TrainConfig, Trainer  # noqa: E402
 
 
@@ -38,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=positive_int, default=128, help="windows per global batch (split over torchrun processes)")
     p.add_argument("--stretch", type=positive_int, default=16, help="consecutive windows per stretch; their frames are encoded once")
     p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--warmup-steps", type=int, default=500, help="linear learning-rate warm-up before the cosine decay")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("runs/train"))
     p.add_argument("--resume", action="store_true", help="continue from OUT/latest.pt")
@@ -45,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--save-every", type=positive_int, default=1000, help="steps between latest.pt writes")
     p.add_argument("--eval-every", type=int, default=200, help="epochs between evaluations (0: only at the end)")
+    r = p.add_argument_group("rollout evaluation (DP3 / FlowPolicy protocol)")
+    r.add_argument("--rollout-episodes", type=int, help="episodes per evaluation (default 20 where the dataset says how to rebuild "
+                   "its environment, as collect.py's files do; 0: held-out action error only)")
+    r.add_argument("--rollout-envs", type=positive_int, default=min(8, os.cpu_count() or 1), help="environment worker processes")
+    r.add_argument("--final-episodes", type=int, help="episodes of the final EMA weights for results.json (default 100 as above; 0: none)")
+    r.add_argument("--video-episodes", type=int, default=1, help="videos of the final evaluation's first episodes, in OUT/videos")
     a = p.add_argument_group("model and ablations (paper Tables III, IV)")
     a.add_argument("--history", type=int, default=7, help="L_0 history frames (3, 5 or 7); stamp only")
     a.add_argument("--no-pyramid", action="store_true", help="no memory pyramid: only the newest history token")
@@ -52,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-action-prior", action="store_true", help="no GRU over past actions")
     a.add_argument("--pyramid-variant", choices=["algorithm1", "window3"], default="algorithm1")
     a.add_argument("--teacher", choices=["ema", "stopgrad", "online"], default="ema", help="consistency-FM teacher weights")
+    a.add_argument("--cfm-delta-t", type=float, help="consistency-FM time step Δt (spec default 0.01; larger learns faster on short CPU runs)")
     a.add_argument("--inference-steps", type=positive_int, help="NFE for flow policies (default 1), DDIM steps for dp3 (default 10)")
     return p
 
@@ -72,24 +89,95 @@ def main() -> int:
     overrides["teacher"] = args.teacher
     if args.inference_steps:
         overrides["inference_steps"] = args.inference_steps
+    if args.cfm_delta_t is not None:
+        if not 0 < args.cfm_delta_t < 0.5:
+            raise StampError(f"--cfm-delta-t must be in (0, 0.5), got {args.cfm_delta_t}")
+        overrides["cfm_delta_t"] = args.cfm_delta_t
     pcfg = make_config(args.policy, args.preset, **overrides)
     tcfg = TrainConfig(data=str(args.data), out=str(args.out), epochs=args.epochs, steps=args.steps, batch_size=args.batch_size,
-                       stretch=args.stretch, lr=args.lr, seed=args.seed, device=args.device, num_workers=args.workers,
-                       save_every=args.save_every, eval_every=args.eval_every)
+                       stretch=args.stretch, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed, device=args.device,
+                       num_workers=args.workers, save_every=args.save_every, eval_every=args.eval_every)
     latest = args.out / "latest.pt"
     if latest.exists() and not args.resume:
         raise StampError(f"{latest} exists; pass --resume to continue it, or choose another --out (nothing was overwritten)")
-    trainer = Trainer(tcfg, pcfg)
-    if args.resume:
-        if not latest.exists():
-            raise StampError(f"--resume: {latest} does not exist")
-        trainer.load(latest)
-    state = trainer.train()
-    if trainer.rank == 0:
-        last = state.history[-1] if state.history else {}
-        print(f"trained {trainer.pcfg.policy}/{trainer.pcfg.preset} for {state.step} steps ({state.epoch} epochs); "
-              f"last evaluation {json.dumps(last)}; checkpoints in {args.out}")
+    evaluator = make_evaluator(args) if int(os.environ.get("RANK", 0)) == 0 else None
+    rollouts = None
+    if evaluator is not None and args.rollout_episodes:
+        def rollouts(policy, epoch: int) -> dict[str, float]:
+            res = evaluator.run(policy, args.rollout_episodes, args.seed, desc=f"rollouts (epoch {epoch})")
+            return {"success_rate": res.success_rate, "mean_episode_length": res.summary()["mean_episode_length"]}
+    try:
+        trainer = Trainer(tcfg, pcfg, rollout_hook=rollouts)
+        if args.resume:
+            if not latest.exists():
+                raise StampError(f"--resume: {latest} does not exist")
+            trainer.load(latest)
+        state = trainer.train()
+        if trainer.rank == 0:
+            last = state.history[-1] if state.history else {}
+            print(f"trained {trainer.pcfg.policy}/{trainer.pcfg.preset} for {state.step} steps ({state.epoch} epochs); "
+                  f"last evaluation {json.dumps(last)}; checkpoints in {args.out}")
+            if evaluator is not None:
+                write_results(trainer, evaluator, args)
+    finally:
+        if evaluator is not None:
+            evaluator.close()
     return 0
+
+
+def make_evaluator(args: argparse.Namespace) -> RolloutEvaluator | None:
+    """Worker envs for the rollouts, built before training so that a dataset that cannot be rolled out fails
+    (rollouts asked for) or says so (the defaults) before any time is spent."""
+    if any(v is not None and v < 0 for v in (args.rollout_episodes, args.final_episodes, args.video_episodes)):
+        raise StampError("--rollout-episodes, --final-episodes and --video-episodes must be >= 0")
+    asked = bool(args.rollout_episodes or args.final_episodes)  # a non-zero count given on the command line
+    args.rollout_episodes = 20 if args.rollout_episodes is None else args.rollout_episodes
+    args.final_episodes = 100 if args.final_episodes is None else args.final_episodes
+    if not (args.rollout_episodes or args.final_episodes):
+        return None
+    info = read_info(args.data)  # a missing or corrupt file is an error of its own
+    try:
+        spec = rollout_spec({"dataset": {"config": info.config}}, str(args.data))
+    except StampError as e:
+        if asked:
+            raise
+        print(f"note: no rollout evaluation ({e}); training evaluates the held-out action error only. "
+              "Pass --rollout-episodes 0 --final-episodes 0 to silence this.", file=sys.stderr)
+        args.rollout_episodes = args.final_episodes = 0
+        return None
+    return RolloutEvaluator(spec, min(args.rollout_envs, max(args.rollout_episodes, args.final_episodes)), args.device)
+
+
+def write_results(trainer: Trainer, evaluator: RolloutEvaluator, args: argparse.Namespace) -> None:
+    """results.json: the paper-style best-5 mean beside a large-sample number of the final EMA weights."""
+    evals = [h for h in trainer.state.history if "success_rate" in h]
+    best = sorted(evals, key=lambda h: h["success_rate"], reverse=True)[:5]
+    results = {"policy": trainer.pcfg.policy, "preset": trainer.pcfg.preset, "suite": evaluator.spec.suite, "task": evaluator.spec.task,
+               "seed": args.seed, "steps": trainer.state.step, "epochs": trainer.state.epoch}
+    if evals:
+        results["paper_style"] = {
+            "success_rate": sum(h["success_rate"] for h in best) / len(best),
+            "definition": f"mean of the best {len(best)} of {len(evals)} evaluations during training (EMA weights); optimistic",
+            "episodes_per_evaluation": args.rollout_episodes,
+            "best": [{"step": h["step"], "epoch": h["epoch"], "success_rate": h["success_rate"]} for h in best]}
+    if args.final_episodes:
+        res = evaluator.run(trainer.ema.model, args.final_episodes, args.seed, record=range(args.video_episodes), desc="final evaluation")
+        summary = res.summary()
+        videos = evaluator.write_videos(res, args.out / "videos")
+        results["final_ema"] = {
+            "success_rate": summary["success_rate"], "episodes": summary["episodes"], "successes": summary["successes"],
+            "mean_episode_length": summary["mean_episode_length"], "latency_ms": summary["latency_ms"],
+            "definition": f"final EMA weights (latest.pt, step {trainer.state.step}), {summary['episodes']} evaluation episodes",
+            "videos": [str(v) for v in videos], "per_episode": summary["per_episode"]}
+        print(format_table(summary, f"final EMA weights on {evaluator.spec.suite}/{evaluator.spec.task}"))
+    out = args.out / "results.json"
+    tmp = out.with_name(".results.json.tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    os.replace(tmp, out)
+    if "paper_style" in results:
+        print(f"paper-style (best {len(best)} of {len(evals)} evaluations x {args.rollout_episodes} episodes): "
+              f"{results['paper_style']['success_rate']:.3f}")
+    print(f"results: {out}")
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from stamp_ms.config_diff import config_differences
 from stamp_ms.data import MinMaxNormalizer, WindowConfig, WindowDataset, read_info
 from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
+from stamp_ms.learning_curve import plot_learning_curve
 from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
 from stamp_ms.models.consistency_fm import FlowNoise
 
@@ -101,7 +102,9 @@ EvalHook = Callable[[Policy, int], dict[str, float]]
 
 
 class Trainer:
-    def __init__(self, tcfg: TrainConfig, pcfg: PolicyConfig, eval_hook: EvalHook | None = None) -> None:
+    def __init__(self, tcfg: TrainConfig, pcfg: PolicyConfig, eval_hook: EvalHook | None = None,
+                 rollout_hook: EvalHook | None = None) -> None:
+        """`eval_hook` replaces the held-out action error; `rollout_hook`'s metrics (success_rate, ...) join it."""
         if tcfg.batch_size % tcfg.stretch:
             raise StampError(f"--batch-size {tcfg.batch_size} must be a multiple of --stretch {tcfg.stretch}")
         self.tcfg, self.rank, self.world = tcfg, *init_distributed(tcfg.device)
@@ -126,6 +129,7 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)
         self.state = TrainState()
         self.eval_hook = eval_hook or (lambda policy, epoch: held_out_action_error(policy, tcfg.data, pcfg, seed=tcfg.seed))
+        self.rollout_hook = rollout_hook
         self.out = Path(tcfg.out)
         self._writer = None
 
@@ -253,6 +257,8 @@ class Trainer:
         if self.rank != 0:
             return {}
         metrics = self.eval_hook(self.ema.model, self.state.epoch)
+        if self.rollout_hook is not None:
+            metrics = {**metrics, **self.rollout_hook(self.ema.model, self.state.epoch)}
         entry = {"step": self.state.step, "epoch": self.state.epoch, **metrics}
         self.state.history.append(entry)
         if metrics:
@@ -262,6 +268,8 @@ class Trainer:
             if value < self.state.best_metric:
                 self.state.best_metric = value
                 self.save("best.pt")
+            plot_learning_curve(self.out / "metrics.jsonl", self.out / "learning_curve.png",
+                                f"{self.pcfg.policy}/{self.pcfg.preset} on {self.info.task}")
         return metrics
 
 

@@ -1,8 +1,11 @@
+import subprocess
+import sys
+
 import numpy as np
 import zarr
 
 from stamp_ms.data import WindowConfig, WindowDataset, read_info
-from tests.conftest import run_cli
+from tests.conftest import REPO, run_cli
 
 
 def write_dp3_zarr(path, ends=(10, 25), n_points=64, rgb=True):
@@ -36,6 +39,12 @@ def test_dp3_zarr_converts_and_trains(tmp_path):
     with h5py.File(out, "r") as f:
         assert f["data/demo_1/obs/point_rgb"].dtype == np.uint8
         assert f["data/demo_1/obs/point_rgb"].shape == (15, 64, 3)
+    # train/run.py trains on it; DP3's files do not say how to rebuild their camera, so no rollouts, said so
+    r = subprocess.run([sys.executable, "train/run.py", "--data", str(out), "--preset", "tiny", "--steps", "2", "--batch-size", "16",
+                        "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "no rollout evaluation" in r.stderr and (tmp_path / "run" / "latest.pt").exists()
+    assert not (tmp_path / "run" / "results.json").exists()
 
 
 def test_bad_zarr_and_existing_output_are_refused(tmp_path):

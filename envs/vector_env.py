@@ -1,0 +1,117 @@
+"""Many environments in worker processes, behind gymnasium's vector API.
+
+`RolloutSpec` says which environment a policy was trained for (read from a
+checkpoint's dataset metadata); `make_vector_env` starts `num_envs` copies in
+spawned worker processes (gymnasium's `AsyncVectorEnv`), each building its own
+simulator and renderer. Autoreset is off: the evaluation runner resets each
+environment itself with the seed of the episode it hands it, so which worker
+runs an episode never changes the episode.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode
+
+from envs.base import ObsConfig
+from envs.registry import make_env, suite_class
+from stamp_ms.errors import StampError
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    suite: str
+    task: str
+    obs: ObsConfig
+    max_steps: int
+
+    @classmethod
+    def from_collect_config(cls, config: dict[str, Any], source: str = "the checkpoint") -> "RolloutSpec":
+        """From the collection config a dataset (and so every checkpoint trained on it) stores."""
+        try:
+            spec = cls(suite=config["suite"], task=config["task"], obs=ObsConfig(**config["obs"]), max_steps=int(config["max_steps"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise StampError(f"{source} does not say how its environment was built ({type(e).__name__}: {e}); "
+                             "was its dataset written by datagen/collect.py?") from e
+        try:
+            suite_class(spec.suite)
+        except StampError as e:
+            raise StampError(f"{source} was trained on suite {spec.suite!r}, which this install cannot run: {e}") from e
+        return spec
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class PointCloudGymEnv(gym.Env):
+    """One `PointCloudEnv` as a gymnasium env: obs = point_cloud (N, 3) + agent_pos (D_s,).
+
+    `reset(seed=s)` starts the episode `s` selects (its task variation);
+    `info["success"]` is the suite's success flag; the episode truncates at
+    `max_steps`. Stepping an ended episode is a no-op that returns its last
+    observation (a vector env steps every worker, also those with nothing left
+    to run). With `record_rgb` set, `info["rgb"]` carries the camera image.
+    """
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, spec: RolloutSpec) -> None:
+        self.spec = spec
+        self.env = make_env(spec.suite, spec.task, spec.obs)
+        obs = self.env.reset(0)
+        self.observation_space = gym.spaces.Dict({
+            "point_cloud": gym.spaces.Box(-np.inf, np.inf, obs["point_cloud"].shape, np.float32),
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, obs["agent_pos"].shape, np.float32),
+        })
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.action_dim,), np.float32)
+        self.render_mode = "rgb_array"
+        self.record_rgb = False
+        self._t = 0
+        self._ended = True
+        self._last: dict[str, np.ndarray] = {}
+
+    def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if not np.isfinite(obs["point_cloud"]).all():
+            raise StampError(f"{self.spec.suite}/{self.spec.task} produced a point cloud with NaN or inf at step {self._t}")
+        self._last = {"point_cloud": obs["point_cloud"], "agent_pos": obs["agent_pos"]}
+        return self._last
+
+    def _info(self, success: bool) -> dict[str, Any]:
+        info: dict[str, Any] = {"success": success, "step": self._t}
+        if self.record_rgb:
+            info["rgb"] = self.env.render_rgb()
+        return info
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is None:
+            raise ValueError("PointCloudGymEnv.reset needs the episode seed (it selects the task variation)")
+        super().reset(seed=seed)
+        self._t, self._ended = 0, False
+        return self._obs(self.env.reset(int(seed))), self._info(False)
+
+    def step(self, action: np.ndarray):
+        if self._ended:
+            return self._last, 0.0, False, True, {"success": False, "step": self._t, "idle": True}
+        result = self.env.step(np.clip(action, -1.0, 1.0))
+        self._t += 1
+        self._ended = self._t >= self.spec.max_steps
+        return self._obs(result.obs), result.reward, False, self._ended, self._info(result.success)
+
+    def render(self) -> np.ndarray:
+        return self.env.render_rgb()
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def make_vector_env(spec: RolloutSpec, num_envs: int) -> AsyncVectorEnv:
+    """`num_envs` spawned workers, each with its own simulator and renderer; autoreset disabled."""
+    if num_envs < 1:
+        raise StampError(f"--num-envs must be >= 1, got {num_envs}")
+    fns = [functools.partial(PointCloudGymEnv, spec) for _ in range(num_envs)]
+    return AsyncVectorEnv(fns, shared_memory=True, context="spawn", autoreset_mode=AutoresetMode.DISABLED)
