@@ -73,7 +73,7 @@ def format_table(summary: dict[str, Any], title: str) -> str:
             ("mean episode length", f"{summary['mean_episode_length']:.1f} steps"),
             ("policy call (plans a chunk)", f"median {lat['median']:.2f} ms, p90 {lat['p90']:.2f} ms, "
                                             f"{lat['calls']} calls, {lat['mean_batch']:.2f} envs per call"),
-            ("frame-only call (streaming)", f"median {lat['observe_only_median']:.2f} ms"),
+            ("frame-only call (no new chunk)", f"median {lat['observe_only_median']:.2f} ms"),
             ("throughput", f"{summary['env_steps_per_s']:.1f} env steps/s with {summary['num_envs']} envs, {summary['wall_s']:.1f} s")]
     width = max(len(k) for k, _ in rows)
     return "\n".join([title] + [f"  {k:<{width}}  {v}" for k, v in rows])
