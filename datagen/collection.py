@@ -28,6 +28,7 @@ import numpy as np
 
 from envs import ObsConfig, PointCloudEnv, make_env
 from envs.seeding import episode_seed
+from stamp_ms.atomic_files import write_text_atomic
 from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, write_dataset, write_episode
 from stamp_ms.errors import DatasetError, StampError
@@ -150,7 +151,7 @@ class PartsDir:
                     + f"\nRun the original command to finish it, choose another --out, or delete {self.root}."
                 )
         else:  # new, or nothing finished yet: nothing to protect
-            _atomic_write_text(meta, json.dumps(settings, indent=2))
+            write_text_atomic(meta, json.dumps(settings, indent=2))
 
     def success_path(self, attempt: int) -> Path:
         return self.root / f"attempt_{attempt:06d}.h5"
@@ -173,16 +174,10 @@ class PartsDir:
                 write_episode(f.create_group("demo"), ep)
             os.replace(tmp, self.success_path(j))
         else:
-            _atomic_write_text(self.failed_path(j), json.dumps({"attempt": j, "seed": ep.attrs["seed"]}))
+            write_text_atomic(self.failed_path(j), json.dumps({"attempt": j, "seed": ep.attrs["seed"]}))
 
     def remove(self) -> None:
         shutil.rmtree(self.root)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 # ---- workers --------------------------------------------------------------

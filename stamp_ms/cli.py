@@ -26,6 +26,15 @@ def fraction(text: str) -> float:
     return v
 
 
+def require_device(device: str) -> None:
+    """Fail early, with what to do, when --device cuda meets a machine without CUDA."""
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise StampError(f"--device {device} was asked for but no CUDA device is visible; use --device cpu")
+
+
 def run_main(main: Callable[[], int]) -> None:
     """Run a CLI main: StampError -> message and exit 2; Ctrl-C -> exit 130."""
     try:

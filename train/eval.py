@@ -18,10 +18,10 @@ if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(
     sys.path.pop(0)  # keep train/ from shadowing installed packages
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from stamp_ms.cli import positive_int, run_main  # noqa: E402
+from stamp_ms.atomic_files import write_json_atomic  # noqa: E402
+from stamp_ms.cli import positive_int, require_device, run_main  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
 from train.evaluation import RolloutEvaluator, format_table, rollout_spec  # noqa: E402
 from train.trainer import policy_from_checkpoint  # noqa: E402
@@ -48,11 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
-    if args.device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise StampError("--device cuda was asked for but no CUDA device is visible; use --device cpu")
+    require_device(args.device)
     if args.json and args.json.exists() and args.json.is_dir():
         raise StampError(f"--json {args.json} is a folder; give a file name")
     policy, ck = policy_from_checkpoint(args.ckpt, use_ema=not args.no_ema)
@@ -73,10 +69,7 @@ def main() -> int:
     for v in videos:
         print(f"  video: {v}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(report, indent=2))
-        os.replace(tmp, args.json)
+        write_json_atomic(args.json, report)
         print(f"  report: {args.json}")
     return 0
 

@@ -28,7 +28,8 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from stamp_ms.cli import positive_int, run_main  # noqa: E402
+from stamp_ms.atomic_files import write_json_atomic  # noqa: E402
+from stamp_ms.cli import positive_int, require_device, run_main  # noqa: E402
 from stamp_ms.data import read_info  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
 from stamp_ms.models import POLICIES, UNET_PRESETS, make_config  # noqa: E402
@@ -75,11 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
-    if args.device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise StampError("--device cuda was asked for but no CUDA device is visible; use --device cpu")
+    require_device(args.device)
     overrides = {}
     if args.policy == "stamp":
         overrides.update(obs_horizon=args.history + 1, use_pyramid=not args.no_pyramid, use_gating=not args.no_gating,
@@ -170,10 +167,7 @@ def write_results(trainer: Trainer, evaluator: RolloutEvaluator, args: argparse.
             "definition": f"final EMA weights (latest.pt, step {trainer.state.step}), {summary['episodes']} evaluation episodes",
             "videos": [str(v) for v in videos], "per_episode": summary["per_episode"]}
         print(format_table(summary, f"final EMA weights on {evaluator.spec.suite}/{evaluator.spec.task}"))
-    out = args.out / "results.json"
-    tmp = out.with_name(".results.json.tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    os.replace(tmp, out)
+    out = write_json_atomic(args.out / "results.json", results)
     if "paper_style" in results:
         print(f"paper-style (best {len(best)} of {len(evals)} evaluations x {args.rollout_episodes} episodes): "
               f"{results['paper_style']['success_rate']:.3f}")

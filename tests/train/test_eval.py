@@ -89,3 +89,6 @@ def test_corrupt_or_foreign_checkpoints_are_refused_clearly(checkpoint, tmp_path
     assert r.returncode == 2 and "does not exist" in r.stderr
     r = run_eval("--ckpt", checkpoint, "--num-envs", 0)
     assert r.returncode == 2 and "--num-envs" in r.stderr
+    if not torch.cuda.is_available():
+        r = run_eval("--ckpt", checkpoint, "--device", "cuda")
+        assert r.returncode == 2 and "no CUDA device is visible" in r.stderr
