@@ -45,6 +45,10 @@ def test_dp3_zarr_converts_and_trains(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "no rollout evaluation" in r.stderr and (tmp_path / "run" / "latest.pt").exists()
     assert not (tmp_path / "run" / "results.json").exists()
+    r = subprocess.run([sys.executable, "train/run.py", "--data", str(out), "--preset", "tiny", "--rollout-episodes", "2",
+                        "--out", str(tmp_path / "asked")], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 2 and "does not say how its environment was built" in r.stderr  # asked for: an error
+    assert not (tmp_path / "asked").exists()
 
 
 def test_bad_zarr_and_existing_output_are_refused(tmp_path):
