@@ -28,7 +28,7 @@ import numpy as np
 
 from envs import ObsConfig, PointCloudEnv, make_env
 from envs.seeding import episode_seed
-from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms.atomic_files import atomic_path, write_text_atomic
 from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, write_dataset, write_episode
 from stamp_ms.errors import DatasetError, StampError
@@ -169,10 +169,8 @@ class PartsDir:
     def save(self, ep: Episode) -> None:
         j = int(ep.attrs["attempt"])
         if ep.attrs["success"]:
-            tmp = self.root / f".tmp-{j:06d}-{os.getpid()}.h5"
-            with h5py.File(tmp, "w") as f:
+            with atomic_path(self.success_path(j)) as tmp, h5py.File(tmp, "w") as f:
                 write_episode(f.create_group("demo"), ep)
-            os.replace(tmp, self.success_path(j))
         else:
             write_text_atomic(self.failed_path(j), json.dumps({"attempt": j, "seed": ep.attrs["seed"]}))
 

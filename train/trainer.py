@@ -23,6 +23,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from stamp_ms.atomic_files import atomic_path
 from stamp_ms.config_diff import config_differences
 from stamp_ms.data import MinMaxNormalizer, WindowConfig, WindowDataset, read_info
 from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
@@ -157,11 +158,9 @@ class Trainer:
 
     def save(self, name: str) -> Path:
         self.out.mkdir(parents=True, exist_ok=True)
-        path = self.out / name
-        tmp = path.with_name(f".{name}.tmp")
-        torch.save(self.checkpoint(), tmp)
-        os.replace(tmp, path)
-        return path
+        with atomic_path(self.out / name) as tmp:
+            torch.save(self.checkpoint(), tmp)
+        return self.out / name
 
     def load(self, path: str | os.PathLike) -> None:
         ck = load_checkpoint(path)

@@ -22,6 +22,7 @@ from typing import Any, Iterable
 import h5py
 import numpy as np
 
+from stamp_ms.atomic_files import atomic_path
 from stamp_ms.errors import DatasetError
 
 FORMAT_VERSION = "1.0"
@@ -201,9 +202,7 @@ def write_dataset(
 
     Returns the number of demos. The file appears at `path` only once it is complete.
     """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
             names: list[str] = []
@@ -231,8 +230,4 @@ def write_dataset(
             f.flush()
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return len(names)

@@ -30,7 +30,6 @@ class StreamingPolicy:
         self.banks: list[torch.Tensor] | None = None  # level l: (num_envs, L_l, D)
         self.token: torch.Tensor | None = None  # (num_envs, D): each env's newest frame token
         self.started: torch.Tensor | None = None  # (num_envs,) bool: has this env seen its timestep-0 frame
-        self.all_started = False
 
     def _levels(self) -> list[torch.nn.Module]:
         return list(self.policy.pyramid.levels) if self.policy.pyramid is not None else []
@@ -63,12 +62,11 @@ class StreamingPolicy:
         if self.banks is None:
             self._allocate(token.shape[-1], token.device)
         start = frame["timesteps"] == 0
-        any_start = bool(start.any())
-        if env_ids is None and not any_start and self.all_started:  # every env mid-episode: no gather/scatter
+        if env_ids is None and not bool(start.any()) and bool(self.started.all()):  # every env mid-episode: no gather/scatter
             self.banks, self.token = self._advance(self.banks, self.token), token
             return
         ids = env_ids if env_ids is not None else torch.arange(self.num_envs, device=token.device)
-        if not self.all_started and not bool((start | self.started[ids]).all()):
+        if not bool((start | self.started[ids]).all()):
             raise ValueError("the first streamed frame of every environment must have timestep 0")
         cont, fresh = ids[~start], ids[start]
         if len(cont):  # the common case: mid-episode, M^(0) takes the previous frame's token
@@ -79,9 +77,7 @@ class StreamingPolicy:
             for bank, new in zip(self.banks, self._full_banks(token[start, None].expand(-1, L0, -1))):
                 bank[fresh] = new
         self.token[ids] = token
-        if not self.all_started:
-            self.started[ids] = True
-            self.all_started = bool(self.started.all())
+        self.started[ids] = True
 
     @torch.no_grad()
     def act(self, past: dict[str, torch.Tensor], env_ids: torch.Tensor | None = None,

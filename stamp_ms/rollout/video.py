@@ -16,6 +16,8 @@ import imageio.v2 as imageio
 import numpy as np
 from matplotlib import colormaps
 
+from stamp_ms.atomic_files import atomic_path
+
 BACKGROUND = np.array([28, 28, 32], dtype=np.uint8)
 SUCCESS_BAR = (np.array([150, 150, 150], dtype=np.uint8), np.array([40, 190, 60], dtype=np.uint8))
 
@@ -66,11 +68,8 @@ def compose_frame(rgb: np.ndarray, points: np.ndarray, low: Sequence[float], hig
 
 def write_video(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: int = 20) -> Path:
     """Encode H.264 MP4 (yuv420p: opens in browsers and players); written under a temp name, then renamed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=16) as w:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=16) as w:
         for f in frames:
             w.append_data(f)
-    os.replace(tmp, path)
-    return path
+    return Path(path)
