@@ -1,9 +1,12 @@
 """Collection throughput beside its floor, measured in one run.
 
   python bench/datagen.py [--task reach] [--episodes 4] [--workers 2] [--json out.json]
+  python bench/datagen.py --suite maniskill --task PickCube-v1 --episodes 3
 
 floor      : simulator step + depth render + Open3D FPS alone, per step (no expert,
-             no back-projection/crop, no storage) - what any point-cloud collector pays
+             no back-projection/crop, no storage) - what any point-cloud collector pays;
+             ManiSkill: its env.step in pointcloud mode (sim + render + its cloud) + our
+             filtering and FPS (the planner, states and storage excluded)
 per worker : `run_expert_episode` in this process (expert, clouds, states), env steps/s
 all workers: a real `collect()` into a temporary file with --workers processes,
              wall clock including process start-up and writing the file
@@ -34,39 +37,54 @@ from stamp_ms.pointcloud import depth_to_world_points, farthest_point_sample  # 
 
 
 def measure_floor(cfg: CollectConfig, steps: int) -> dict[str, float]:
-    env = make_env(cfg.suite, cfg.task, cfg.obs)
-    cam, sim, box = env._camera, env._sim, env._camera.box
-    env.reset(0)
+    env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
+    obs = env.reset(0)
     rng = np.random.default_rng(0)
     t_sim = t_render = t_fps = 0.0
     for _ in range(steps):
-        a = rng.uniform(-1, 1, 4)
-        t0 = time.perf_counter()
-        env._env.step(a)
-        t1 = time.perf_counter()
-        depth = cam.render_depth(sim.data)
-        t2 = time.perf_counter()
-        pts = depth_to_world_points(depth, cam.pose(sim.data))
-        pts = pts[box.contains(pts)]
-        t3 = time.perf_counter()
-        farthest_point_sample(pts, cfg.obs.num_points)
-        t4 = time.perf_counter()
-        t_sim, t_render, t_fps = t_sim + t1 - t0, t_render + t2 - t1, t_fps + t4 - t3
+        if cfg.suite == "maniskill":  # joint targets near the start pose (random ones swing the arm out of view)
+            a = np.append(obs["agent_pos"][: env.action_dim - 1] + rng.normal(0, 0.02, env.action_dim - 1), 1.0)
+        else:
+            a = rng.uniform(env.action_low, env.action_high)
+        t_sim_i, t_render_i, t_fps_i = _floor_step(env, cfg, a)
+        t_sim, t_render, t_fps = t_sim + t_sim_i, t_render + t_render_i, t_fps + t_fps_i
     env.close()
     per_step = (t_sim + t_render + t_fps) / steps
     return {"sim_ms": 1e3 * t_sim / steps, "render_ms": 1e3 * t_render / steps, "fps_ms": 1e3 * t_fps / steps,
             "steps_per_s": 1.0 / per_step}
 
 
+def _floor_step(env, cfg: CollectConfig, action: np.ndarray) -> tuple[float, float, float]:
+    """(simulate, render, filter + FPS) seconds of one step, through the suite's simulator directly."""
+    if cfg.suite == "maniskill":  # ManiSkill's env.step simulates and renders in one call: all of it counts as render
+        t0 = time.perf_counter()
+        raw = env._env.step(action)[0]
+        t1 = time.perf_counter()
+        env._observe(raw)  # our filtering + FPS
+        t2 = time.perf_counter()
+        return 0.0, t1 - t0, t2 - t1
+    cam, sim, box = env._camera, env._sim, env._camera.box
+    t0 = time.perf_counter()
+    env._env.step(action)
+    t1 = time.perf_counter()
+    depth = cam.render_depth(sim.data)
+    t2 = time.perf_counter()
+    pts = depth_to_world_points(depth, cam.pose(sim.data))
+    pts = pts[box.contains(pts)]
+    t3 = time.perf_counter()
+    farthest_point_sample(pts, cfg.obs.num_points)
+    t4 = time.perf_counter()
+    return t1 - t0, t2 - t1, t4 - t3
+
+
 def measure_worker(cfg: CollectConfig, episodes: int) -> float:
-    env = make_env(cfg.suite, cfg.task, cfg.obs)
+    env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
     run_expert_episode(env, cfg, 0)  # warm-up
     t0 = time.perf_counter()
-    for j in range(1, episodes + 1):
-        run_expert_episode(env, cfg, j)
+    steps = sum(run_expert_episode(env, cfg, j).num_samples for j in range(1, episodes + 1))
     dt = time.perf_counter() - t0
     env.close()
-    return episodes * cfg.max_steps / dt
+    return steps / dt
 
 
 def main() -> int:
@@ -74,14 +92,16 @@ def main() -> int:
     p.add_argument("--suite", default="metaworld")
     p.add_argument("--task", default="reach")
     p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--max-steps", type=int, default=None, help="default: the suite's (metaworld 200, maniskill 400)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     cls = suite_class(args.suite)
-    cfg = CollectConfig(args.suite, cls.canonical_task(args.task), cls.default_obs_config(), max_steps=args.max_steps)
+    task = cls.canonical_task(args.task)
+    cfg = CollectConfig(args.suite, task, cls.default_obs_config(task), max_steps=args.max_steps or cls.default_max_steps(task),
+                        env_options=cls.check_env_options({}))
 
-    floor = measure_floor(cfg, 400)
+    floor = measure_floor(cfg, 400 if cfg.suite == "metaworld" else 100)
     worker = measure_worker(cfg, args.episodes)
     with tempfile.TemporaryDirectory() as tmp:
         n = args.episodes * args.workers
@@ -97,7 +117,10 @@ def main() -> int:
     ]
     print(f"{cfg.suite}/{cfg.task}, {cfg.obs.width}x{cfg.obs.height} depth, N={cfg.obs.num_points}, "
           f"{os.cpu_count()} CPUs, python {sys.version.split()[0]}")
-    print(f"floor per step: sim {floor['sim_ms']:.2f} ms, depth render {floor['render_ms']:.2f} ms, FPS {floor['fps_ms']:.2f} ms")
+    if cfg.suite == "maniskill":
+        print(f"floor per step: env.step in pointcloud mode (sim + render) {floor['render_ms']:.2f} ms, filter + FPS {floor['fps_ms']:.2f} ms")
+    else:
+        print(f"floor per step: sim {floor['sim_ms']:.2f} ms, depth render {floor['render_ms']:.2f} ms, FPS {floor['fps_ms']:.2f} ms")
     print(f"\n{'measure':<40}{'env steps/s':>12}  notes")
     for name, v, note in rows:
         print(f"{name:<40}{v:>12.1f}  {note}")

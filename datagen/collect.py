@@ -1,6 +1,7 @@
 """Collect expert demonstrations with point clouds into one HDF5 file.
 
   python datagen/collect.py --suite metaworld --task assembly --episodes 10 --out data/metaworld/assembly.h5
+  python datagen/collect.py --suite maniskill --task PickCube-v1 --episodes 100 --workers 2 --out data/maniskill/PickCube-v1.h5
 
 Resumable: a killed run leaves complete files only; the same command again
 adds just the missing episodes. An existing file made with other settings is
@@ -24,8 +25,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from stamp_ms.cli import fraction, positive_int, run_main
+from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from datagen.collection import CollectConfig, PartsDir, collect
-from envs import SUITES, ObsConfig, suite_class
+from envs import SUITES, suite_class
 from stamp_ms.errors import StampError
 
 
@@ -34,45 +36,29 @@ def build_parser() -> argparse.ArgumentParser:
         prog="datagen/collect.py",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        epilog="Episodes run for exactly --max-steps steps and are kept only if the task's success flag became true. "
-        "Suite defaults for camera and crop box: see docs/dataset-format.md.",
+        epilog="MetaWorld episodes run for exactly --max-steps steps; ManiSkill's motion planners end an episode where "
+        "their plan ends (at most --max-steps). Only episodes whose success flag became true are kept. "
+        "Suite defaults for camera and crop box: docs/dataset-format.md and docs/maniskill.md.",
     )
-    p.add_argument("--suite", choices=sorted(SUITES), default="metaworld", help="simulator suite")
+    p.add_argument("--suite", choices=SUITES, default="metaworld", help="simulator suite")
     p.add_argument("--task", help="task name, e.g. assembly or assembly-v3 (see --list-tasks)")
     p.add_argument("--episodes", type=positive_int, help="successful episodes to keep")
     p.add_argument("--out", type=Path, help="output .h5 file (parent folders are created)")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel simulator processes")
-    p.add_argument("--max-steps", type=positive_int, default=200, help="steps per episode (DP3's convention: 200)")
+    p.add_argument("--max-steps", type=positive_int, default=None,
+                   help="steps per episode (metaworld: 200, DP3's convention); for maniskill the longest plan kept (400)")
     p.add_argument("--seed", type=int, default=0, help="base seed; episode j uses a variation derived from (seed, j)")
     p.add_argument("--max-attempts", type=positive_int, default=None, help="give up after this many attempts (default 3*episodes+10)")
     p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
-    g = p.add_argument_group("observation (defaults depend on the suite)")
-    g.add_argument("--camera", help="camera name (metaworld default: corner2)")
-    g.add_argument("--width", type=positive_int, help="depth image width (default 128)")
-    g.add_argument("--height", type=positive_int, help="depth image height (default 128)")
-    g.add_argument("--num-points", type=positive_int, help="points per cloud after farthest-point sampling (default 1024)")
-    g.add_argument("--crop-low", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box low corner, world frame (m)")
-    g.add_argument("--crop-high", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box high corner, world frame (m)")
-    g.add_argument("--rgb", action="store_true", help="also store point colours (obs/point_rgb)")
+    add_observation_arguments(p.add_argument_group("observation (defaults depend on the suite)"))
+    m = p.add_argument_group("maniskill")
+    m.add_argument("--control-mode", help="ManiSkill control mode of the stored actions (default pd_joint_pos, what the "
+                   "planners output; others, e.g. pd_joint_delta_pos or pd_ee_delta_pose, are converted by ManiSkill's tool)")
+    m.add_argument("--sim-backend", help="ManiSkill simulation backend (default physx_cpu)")
+    m.add_argument("--robot-uids", help="robot (default: the task's own; panda_wristcam is replaced by panda, whose "
+                   "arm is the same, because its hand camera quadruples the CPU render time)")
     p.add_argument("--list-tasks", action="store_true", help="print the suite's task names and exit")
     return p
-
-
-def obs_config_from_args(suite: str, args: argparse.Namespace) -> ObsConfig:
-    d = suite_class(suite).default_obs_config()
-    overrides = {
-        "camera": args.camera,
-        "width": args.width,
-        "height": args.height,
-        "num_points": args.num_points,
-        "crop_low": tuple(args.crop_low) if args.crop_low else None,
-        "crop_high": tuple(args.crop_high) if args.crop_high else None,
-    }
-    kwargs = {**d.__dict__, **{k: v for k, v in overrides.items() if v is not None}, "rgb": args.rgb or d.rgb}
-    try:
-        return ObsConfig(**kwargs)
-    except ValueError as e:
-        raise StampError(str(e)) from e
 
 
 def check_output_path(out: Path) -> None:
@@ -95,13 +81,22 @@ def main() -> int:
     args = parser.parse_args()
     cls = suite_class(args.suite)
     if args.list_tasks:
-        print("\n".join(cls.task_names()))
+        experts = set(cls.expert_tasks())
+        names = cls.task_names()
+        if len(experts) == len(names):
+            print("\n".join(names))
+        else:  # expert tasks first, marked
+            print("\n".join(f"{t}{'  (expert)' if t in experts else ''}" for t in names))
         return 0
     for name in ("task", "episodes", "out"):
         if getattr(args, name) is None:
             parser.error(f"--{name} is required (see --help)")
     task = cls.canonical_task(args.task)
-    cfg = CollectConfig(suite=args.suite, task=task, obs=obs_config_from_args(args.suite, args), max_steps=args.max_steps, seed=args.seed)
+    cls.check_expert(task)
+    options = {k: getattr(args, k) for k in ("control_mode", "sim_backend", "robot_uids") if getattr(args, k) is not None}
+    cfg = CollectConfig(suite=args.suite, task=task, obs=obs_config_from_args(args.suite, args, task),
+                        max_steps=args.max_steps or cls.default_max_steps(task), seed=args.seed,
+                        env_options=cls.check_env_options(options))
     check_output_path(args.out)
 
     bars: list[tqdm] = []  # created on the first report, so a run with nothing to do prints no bar
@@ -125,8 +120,12 @@ def main() -> int:
     finally:
         for bar in bars:
             bar.close()
-    if s.new_attempts == 0:
+    if s.new_attempts == 0 and not s.assembled:
         print(f"{s.out} already holds {s.kept} episodes (>= {args.episodes} requested) with these settings; nothing to do.")
+        return 0
+    if s.new_attempts == 0:
+        print(f"assembled {s.out} ({s.kept} episodes of {s.tried} tried) from the attempts an interrupted run had finished; "
+              "no new episodes were needed.")
         return 0
     rate = s.steps / s.seconds if s.seconds else 0.0
     size_mb = Path(s.out).stat().st_size / 1e6

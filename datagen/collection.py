@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -27,11 +28,14 @@ import h5py
 import numpy as np
 
 from envs import ObsConfig, PointCloudEnv, make_env
+from envs.base import ExpertFailed, StepResult
 from envs.seeding import episode_seed
-from stamp_ms.atomic_files import atomic_path, write_text_atomic
+from stamp_ms.atomic_files import atomic_path, is_disk_full, write_text_atomic
 from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, write_dataset, write_episode
 from stamp_ms.errors import DatasetError, StampError
+from stamp_ms.output_lock import exclusive_output
+from stamp_ms.worker_lifetime import die_with_parent
 
 PACKAGES = ("stamp-ms", "numpy", "torch", "open3d", "h5py", "gymnasium", "mujoco", "metaworld", "gymnasium-robotics", "mani-skill", "sapien")
 
@@ -45,6 +49,7 @@ class CollectConfig:
     obs: ObsConfig
     max_steps: int = 200
     seed: int = 0
+    env_options: dict[str, Any] = field(default_factory=dict)  # the suite's own settings (ManiSkill: control mode, ...)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -54,7 +59,22 @@ class CollectConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "CollectConfig":
-        return cls(suite=d["suite"], task=d["task"], obs=ObsConfig(**d["obs"]), max_steps=d["max_steps"], seed=d["seed"])
+        """Also reads configs of files written before a field existed: it takes its default (as they were made)."""
+        return cls(suite=d["suite"], task=d["task"], obs=ObsConfig(**d["obs"]), max_steps=d["max_steps"], seed=d["seed"],
+                   env_options=dict(d.get("env_options", {})))
+
+
+def migrated(settings: dict[str, Any]) -> dict[str, Any]:
+    """A stored config as today's code writes it, so an older file is compared field by field, not refused for its age."""
+    try:
+        return CollectConfig.from_dict(settings).to_dict()
+    except (KeyError, TypeError, ValueError):
+        return settings
+
+
+def provenance(command: str = "") -> dict[str, str]:
+    """How and when a file was made: the command line (this process's by default) and the time."""
+    return {"command": command or shlex.join([sys.executable, *sys.argv]), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
 def package_versions() -> dict[str, str]:
@@ -80,27 +100,38 @@ class AttemptResult:
 
 
 def run_expert_episode(env: PointCloudEnv, cfg: CollectConfig, attempt: int) -> Episode:
-    """Roll the suite's expert for exactly `max_steps` steps from the variation of `attempt`."""
+    """Run the suite's expert from the variation of `attempt`: exactly `max_steps` steps for a per-step
+    expert, up to the end of its plan (at most `max_steps`) for an episode-level one."""
     seed = episode_seed(cfg.seed, attempt)
-    obs = env.reset(seed)
-    record = env.episode_record()
-    keys = [k for k in obs if k != "num_padded"]
-    frames: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    frames: dict[str, list[np.ndarray]] = {}
     actions, rewards, states, padded = [], [], [], []
     success_step = -1
-    for t in range(cfg.max_steps):
-        for k in keys:
-            frames[k].append(obs[k])
+    final_success = False
+
+    def on_step(obs: dict[str, np.ndarray], state: np.ndarray, action: np.ndarray, result: StepResult) -> None:
+        nonlocal success_step, final_success
+        for k, v in obs.items():
+            if k != "num_padded":
+                frames.setdefault(k, []).append(v)
         padded.append(int(obs["num_padded"]))
-        states.append(env.get_sim_state())
-        action = env.expert_action(obs)
-        result = env.step(action)
+        states.append(state)
         actions.append(action)
         rewards.append(result.reward)
         if result.success and success_step < 0:
-            success_step = t
-        obs = result.obs
-    dones = np.zeros(cfg.max_steps, dtype=np.uint8)
+            success_step = len(actions) - 1
+        final_success = result.success
+
+    try:
+        env.run_expert(seed, cfg.max_steps, on_step)
+        failure = ""
+    except ExpertFailed as e:
+        failure = str(e)
+    record = env.episode_record()
+    if not actions:  # the expert found no plan at all: a failed attempt with nothing to store
+        return Episode(np.zeros((0, 1), np.float32), np.zeros(0, np.float32), np.zeros(0, np.uint8), {},
+                       attrs={"attempt": attempt, "seed": seed, "success": False, "expert_failure": failure, "padded_frames": 0})
+    T = len(actions)
+    dones = np.zeros(T, dtype=np.uint8)
     dones[-1] = 1
     padded_arr = np.asarray(padded)
     return Episode(
@@ -108,12 +139,14 @@ def run_expert_episode(env: PointCloudEnv, cfg: CollectConfig, attempt: int) -> 
         rewards=np.asarray(rewards, dtype=np.float32),
         dones=dones,
         states=np.asarray(states),
+        final_state=env.get_sim_state(),
         obs={k: np.stack(v) for k, v in frames.items()},
         attrs={
             "attempt": attempt,
             "seed": seed,
-            "success": success_step >= 0,
+            "success": success_step >= 0 and not failure,
             "success_step": success_step,
+            "final_success": bool(final_success),
             "expert": env.expert_name,
             "episode_record": record,
             "camera": env.camera_pose().to_dict(),
@@ -142,7 +175,7 @@ class PartsDir:
             stale.unlink()
         meta = self.root / "settings.json"
         if meta.exists() and self.done():
-            old = json.loads(meta.read_text())
+            old = migrated(json.loads(meta.read_text()))
             diffs = config_differences(old, settings)
             if diffs:
                 raise DatasetError(
@@ -172,7 +205,10 @@ class PartsDir:
             with atomic_path(self.success_path(j)) as tmp, h5py.File(tmp, "w") as f:
                 write_episode(f.create_group("demo"), ep)
         else:
-            write_text_atomic(self.failed_path(j), json.dumps({"attempt": j, "seed": ep.attrs["seed"]}))
+            failed = {"attempt": j, "seed": ep.attrs["seed"]}
+            if ep.attrs.get("expert_failure"):
+                failed["expert_failure"] = ep.attrs["expert_failure"]
+            write_text_atomic(self.failed_path(j), json.dumps(failed))
 
     def remove(self) -> None:
         shutil.rmtree(self.root)
@@ -185,11 +221,13 @@ _worker_cfg: CollectConfig | None = None
 _worker_parts: PartsDir | None = None
 
 
-def _init_worker(cfg: CollectConfig, out: str) -> None:
+def _init_worker(cfg: CollectConfig, out: str, parent_pid: int | None = None) -> None:
     global _worker_env, _worker_cfg, _worker_parts
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     _worker_cfg = cfg
     _worker_parts = PartsDir(Path(out))
-    _worker_env = make_env(cfg.suite, cfg.task, cfg.obs)
+    _worker_env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
 
 
 def _run_attempt(attempt: int) -> AttemptResult:
@@ -218,6 +256,7 @@ class CollectSummary:
     steps: int
     padded_frames: int
     attempts_failed: list[int] = field(default_factory=list)
+    assembled: bool = False  # the output file was (re)written by this run
 
 
 def existing_attempts(out: Path, settings: dict[str, Any]) -> dict[int, bool]:
@@ -225,7 +264,7 @@ def existing_attempts(out: Path, settings: dict[str, Any]) -> dict[int, bool]:
     if not out.exists():
         return {}
     with open_dataset(out) as f:
-        old = json.loads(f["data"].attrs["config"])
+        old = migrated(json.loads(f["data"].attrs["config"]))
         diffs = config_differences(old, settings)
         if diffs:
             raise DatasetError(
@@ -263,8 +302,22 @@ def collect(
     command: str = "",
     progress: Callable[[int, int, int], None] | None = None,
 ) -> CollectSummary:
-    """Collect until `out` holds `episodes` successful demos; resumes whatever was done before."""
-    out = Path(out)
+    """Collect until `out` holds `episodes` successful demos; resumes whatever was done before.
+
+    One writer per output: a second collection into the same `out` refuses at once, naming this one."""
+    with exclusive_output(out, "a collection"):
+        try:
+            return _collect(cfg, Path(out), episodes, workers=workers, max_attempts=max_attempts,
+                            valid_fraction=valid_fraction, command=command, progress=progress)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            raise StampError(f"the disk is full ({e}). Finished attempts are kept in {PartsDir(Path(out)).root} and "
+                             f"{out} is untouched; free space and run the same command again to resume.") from e
+
+
+def _collect(cfg: CollectConfig, out: Path, episodes: int, *, workers: int, max_attempts: int | None,
+             valid_fraction: float, command: str, progress: Callable[[int, int, int], None] | None) -> CollectSummary:
     settings = cfg.to_dict()
     in_file = existing_attempts(out, settings)
     parts = PartsDir(out)
@@ -297,7 +350,8 @@ def collect(
     report()
     pool = None
     if workers > 1:
-        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(cfg, str(out)))
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
+                                   initargs=(cfg, str(out), os.getpid()))
     else:
         _init_worker(cfg, str(out))
     try:
@@ -335,7 +389,7 @@ def collect(
     failed = sorted(j for j, ok in done.items() if not ok and j <= last)
     _assemble(out, parts, kept, cfg, failed, valid_fraction, command)
     parts.remove()
-    return CollectSummary(str(out), len(kept), last + 1, new, time.perf_counter() - t0, steps, padded, failed)
+    return CollectSummary(str(out), len(kept), last + 1, new, time.perf_counter() - t0, steps, padded, failed, assembled=True)
 
 
 def _raise_too_many_failures(done: dict[int, bool], episodes: int, max_attempts: int, cfg: CollectConfig) -> None:
@@ -388,8 +442,7 @@ def _assemble(
                 "num_points": cfg.obs.num_points,
                 "attempts_failed": failed,
                 "package_versions": package_versions(),
-                "command": command or " ".join(sys.argv),
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                **provenance(command),
             },
             valid_fraction=valid_fraction,
             split_seed=cfg.seed,

@@ -1,10 +1,22 @@
-"""Convert other tools' demonstration files into the stamp-ms HDF5 format.
+"""Convert demonstration files between other tools' formats and the stamp-ms HDF5 format.
 
   python datagen/convert.py --from dp3-zarr metaworld_assembly_expert.zarr --out data/assembly.h5 --suite metaworld --task assembly
+  python datagen/convert.py --from maniskill demos/PickCube-v1/motionplanning/trajectory.h5 --out data/maniskill/pick.h5
+  python datagen/convert.py --to maniskill data/maniskill/PickCube-v1.h5 --out exported/PickCube-v1
 
 dp3-zarr: DP3 / FlowPolicy's zarr stores: data/point_cloud (T, N, 3 or 6: xyz[+rgb 0..255]),
 data/state (T, D_s), data/action (T, D_a), optional data/full_state, meta/episode_ends (E,).
 Converted demos have no simulator states (they cannot be replayed) and zero rewards.
+
+--from maniskill: a trajectory as ManiSkill's RecordEpisode writes it, TRAJ.h5 (traj_K/actions, T+1
+traj_K/env_states) with TRAJ.json beside it. Each episode is reset to its seed, set to each stored env
+state and rendered by our adapter (observation options as datagen/collect.py's); actions and states are
+the trajectory's, so the demos replay (datagen/inspect.py --replay K).
+
+--to maniskill: one of our ManiSkill datasets as OUT.h5 + OUT.json in that layout (env states: our states
+plus final_state; each step's success, terminated and truncated from stepping ManiSkill from the stored
+state), for `python -m mani_skill.trajectory.replay_trajectory --traj-path OUT.h5 --use-env-states`
+and ManiSkill's dataset loaders.
 """
 
 from __future__ import annotations
@@ -18,16 +30,16 @@ if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(
     sys.path.pop(0)
 
 import argparse  # noqa: E402
-import shlex  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path
-from typing import Iterator
+from pathlib import Path  # noqa: E402
+from typing import Iterator  # noqa: E402
 
-import numpy as np
+import numpy as np  # noqa: E402
 
-from stamp_ms.cli import fraction, run_main
-from stamp_ms.data.hdf5_format import Episode, write_dataset
-from stamp_ms.errors import DatasetError, StampError
+from datagen.collection import provenance  # noqa: E402
+from datagen.obs_options import add_observation_arguments, obs_config_from_args  # noqa: E402
+from stamp_ms.cli import fraction, run_main  # noqa: E402
+from stamp_ms.data.hdf5_format import Episode, write_dataset  # noqa: E402
+from stamp_ms.errors import DatasetError, StampError  # noqa: E402
 
 _REQUIRED = ("data/point_cloud", "data/state", "data/action", "meta/episode_ends")
 
@@ -44,7 +56,12 @@ def read_dp3_zarr(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
     missing = [k for k in _REQUIRED if k not in root]
     if missing:
         raise DatasetError(f"{path} is not a DP3-style zarr store: missing {', '.join(missing)} (needs {', '.join(_REQUIRED)})")
-    arrays = {k: np.asarray(root[f"data/{k}"]) for k in ("point_cloud", "state", "action", "full_state") if f"data/{k}" in root}
+    names = [f"data/{k}" for k in ("point_cloud", "state", "action", "full_state") if f"data/{k}" in root] + ["meta/episode_ends"]
+    pickled = [n for n in names if root[n].dtype.kind not in "biuf"]  # object arrays decode through pickle: code could run
+    if pickled:
+        raise DatasetError(f"{path}: {', '.join(pickled)} hold {root[pickled[0]].dtype} values, not numbers; reading them "
+                           "would unpickle Python objects (which can run code), so the store was refused unread")
+    arrays = {n.split("/", 1)[1]: np.asarray(root[n]) for n in names[:-1]}
     ends = np.asarray(root["meta/episode_ends"]).astype(np.int64)
     T = len(arrays["action"])
     if len(ends) == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] != T:
@@ -81,23 +98,26 @@ def dp3_episodes(arrays: dict[str, np.ndarray], ends: np.ndarray, source: str) -
         )
 
 
+# ---- the command --------------------------------------------------------------
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen/convert.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("input", type=Path, help="input store")
-    p.add_argument("--from", dest="fmt", choices=["dp3-zarr"], required=True, help="input format")
-    p.add_argument("--out", type=Path, required=True, help="output .h5 (must not exist)")
-    p.add_argument("--suite", default="metaworld", help="suite the demos come from (for evaluation)")
-    p.add_argument("--task", help="task name (default: taken from the input's file name)")
+    p.add_argument("input", type=Path, help="input store or file")
+    way = p.add_mutually_exclusive_group(required=True)
+    way.add_argument("--from", dest="fmt", choices=["dp3-zarr", "maniskill"], help="import from this format")
+    way.add_argument("--to", choices=["maniskill"], help="export one of our datasets to this format")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output .h5 (must not exist); --to maniskill: OUT.h5 and OUT.json are written (neither may exist)")
+    p.add_argument("--suite", default="metaworld", help="dp3-zarr: suite the demos come from (for evaluation)")
+    p.add_argument("--task", help="task name (dp3-zarr: default from the input's file name; maniskill: default the .json's env_id)")
     p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
+    add_observation_arguments(p.add_argument_group("observation (--from maniskill; defaults as datagen/collect.py --suite maniskill)"))
     return p
 
 
-def main() -> int:
-    args = build_parser().parse_args()
-    if args.out.exists():
-        raise StampError(f"{args.out} already exists; it was left untouched. Choose another --out or delete it first.")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+def import_dp3_zarr(args: argparse.Namespace) -> int:
     arrays, ends = read_dp3_zarr(args.input)
     task = args.task or args.input.stem
     n_points = int(arrays["point_cloud"].shape[1])
@@ -109,11 +129,28 @@ def main() -> int:
         env_args={"env_name": task, "type": args.suite, "env_kwargs": {}},
         config={"source": {"format": args.fmt, "path": str(args.input.resolve())}, "suite": args.suite, "task": task,
                 "obs": {"num_points": n_points, "rgb": arrays["point_cloud"].shape[-1] == 6}},
-        extra={"num_points": n_points, "command": shlex.join([sys.executable, *sys.argv]),
-               "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+        extra={"num_points": n_points, **provenance()},
         valid_fraction=args.valid_fraction,
     )
     print(f"converted {n} episodes ({ends[-1]} steps, {n_points} points per cloud) from {args.input} into {args.out}")
+    return 0
+
+
+def main() -> int:
+    args = build_parser().parse_args()
+    if args.fmt == "dp3-zarr" or args.to is None:
+        if args.out.exists():
+            raise StampError(f"{args.out} already exists; it was left untouched. Choose another --out or delete it first.")
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.fmt == "dp3-zarr":
+        return import_dp3_zarr(args)
+    from datagen import maniskill_trajectory  # h5py + the adapter: only for ManiSkill files
+
+    if args.to:
+        maniskill_trajectory.export_maniskill(args.input, args.out)
+    else:
+        maniskill_trajectory.import_maniskill(args.input, args.out, args.task,
+                                              lambda task: obs_config_from_args("maniskill", args, task), args.valid_fraction)
     return 0
 
 

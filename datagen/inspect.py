@@ -20,7 +20,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from stamp_ms.cli import run_main  # noqa: E402
-from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset  # noqa: E402
+from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset, read_array  # noqa: E402
 from stamp_ms.errors import DatasetError  # noqa: E402
 
 
@@ -52,13 +52,9 @@ def summarize(path: Path) -> dict:
                 "success_step": int(g.attrs.get("success_step", -1)),
                 "padded_frames": int(g.attrs.get("padded_frames", 0)),
             })
-            arrays = {"actions": g["actions"], "rewards": g["rewards"], **{f"obs/{o}": g["obs"][o] for o in g["obs"]}}
-            if "states" in g:
-                arrays["states"] = g["states"]
-            for name, ds in arrays.items():
-                a = ds[()]
-                if not np.all(np.isfinite(a)):
-                    raise DatasetError(f"{k}/{name} holds NaN/inf values; the file is damaged. Re-collect it.")
+            names = ["actions", "rewards", *(f"obs/{o}" for o in g.get("obs", {}))] + (["states"] if "states" in g else [])
+            for name in names:
+                a = read_array(g, name, finite=True)  # a missing, unreadable or NaN array: named, with what to do
                 shapes[name] = (shapes.get(name, (0,))[0] + a.shape[0], *a.shape[1:])
                 lo, hi = float(a.min()), float(a.max())
                 old = ranges.get(name, [lo, hi])
@@ -108,8 +104,8 @@ def render(path: Path, demo: int, n_frames: int, out: Path) -> None:
         g = f[f"data/{keys[demo]}"]
         T = int(g.attrs["num_samples"])
         ts = np.unique(np.linspace(0, T - 1, max(1, n_frames)).round().astype(int))
-        clouds = [g["obs/point_cloud"][t] for t in ts]
-        colors = [g["obs/point_rgb"][t] for t in ts] if "point_rgb" in g["obs"] else None
+        clouds = [read_array(g, "obs/point_cloud", t) for t in ts]
+        colors = [read_array(g, "obs/point_rgb", t) for t in ts] if "obs/point_rgb" in g else None
         task = f["data"].attrs.get("task", "")
     out.parent.mkdir(parents=True, exist_ok=True)
     plot_clouds(clouds, [f"t = {t}" for t in ts], out, colors=colors, suptitle=f"{task} {keys[demo]} ({len(clouds[0])} points)")

@@ -14,7 +14,7 @@ import numpy as np
 
 from datagen.collection import CollectConfig
 from envs import make_env
-from stamp_ms.data.hdf5_format import demo_keys, open_dataset
+from stamp_ms.data.hdf5_format import demo_keys, open_dataset, read_array
 from stamp_ms.errors import DatasetError
 
 
@@ -39,10 +39,10 @@ def replay_demo(path: str, demo: int) -> ReplayReport:
             raise DatasetError(f"{keys[demo]} has no stored simulator states (a converted dataset?); it cannot be replayed")
         cfg = CollectConfig.from_dict(json.loads(f["data"].attrs["config"]))
         record = json.loads(g.attrs["episode_record"])
-        actions, states = g["actions"][()], g["states"][()]
-        clouds = g["obs/point_cloud"][()]
+        actions, states = read_array(g, "actions"), read_array(g, "states")
+        clouds = read_array(g, "obs/point_cloud")
         success_stored = bool(g.attrs["success"])
-    env = make_env(cfg.suite, cfg.task, cfg.obs)
+    env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
     try:
         obs = env.reset_to(record, states[0])
         drift = np.zeros(len(actions))

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 
@@ -31,6 +31,7 @@ class ObsConfig:
     crop_low: tuple[float, float, float] = (-1.0, -1.0, -1.0)
     crop_high: tuple[float, float, float] = (1.0, 1.0, 1.0)
     rgb: bool = False
+    remove_outliers: bool = False  # Open3D statistical outlier removal after the crop (20 neighbours, 2 std)
 
     def __post_init__(self) -> None:
         if self.num_points < 1:
@@ -51,6 +52,15 @@ class StepResult:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+# on_step(obs, sim_state, action, result): one executed step, with the observation and the
+# simulator state from before the action. An episode-level expert calls it once per step.
+StepCallback = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray, StepResult], None]
+
+
+class ExpertFailed(StampError):
+    """The expert gave up on this episode (no plan found, or longer than the step budget); the attempt fails."""
+
+
 class PointCloudEnv(abc.ABC):
     """One task of one suite, observed as point clouds.
 
@@ -59,7 +69,7 @@ class PointCloudEnv(abc.ABC):
     """
 
     suite: ClassVar[str] = ""
-    action_dim: ClassVar[int]
+    action_dim: int  # a class constant for most suites; ManiSkill sets it per task and control mode
 
     def __init__(self, task: str, obs_config: ObsConfig) -> None:
         self.task = task
@@ -83,9 +93,34 @@ class PointCloudEnv(abc.ABC):
         raise StampError(f"unknown {cls.suite} task {name!r}. Valid tasks ({len(names)}): {', '.join(names)}")
 
     @classmethod
+    def expert_tasks(cls) -> list[str]:
+        """The tasks that have an expert (all of them unless a suite says otherwise)."""
+        return cls.task_names()
+
+    @classmethod
+    def check_expert(cls, task: str) -> None:
+        """Refuse, listing those that have one, a task without an expert."""
+        experts = cls.expert_tasks()
+        if task not in experts:
+            raise StampError(f"{cls.suite} task {task!r} has no expert to collect demos with. "
+                             f"Tasks with an expert ({len(experts)}): {', '.join(experts)}")
+
+    @classmethod
     @abc.abstractmethod
-    def default_obs_config(cls) -> ObsConfig:
-        """The documented default camera, resolution and workspace crop of this suite."""
+    def default_obs_config(cls, task: str | None = None) -> ObsConfig:
+        """The documented default camera, resolution and workspace crop of this suite (for `task`)."""
+
+    @classmethod
+    def default_max_steps(cls, task: str) -> int:
+        """Steps per episode: fixed-length collection for per-step experts, the rollout budget for evaluation."""
+        return 200
+
+    @classmethod
+    def check_env_options(cls, options: dict[str, Any]) -> dict[str, Any]:
+        """The suite's own settings (`make_env`'s env_options), completed with defaults; unknown keys are refused."""
+        if options:
+            raise StampError(f"suite {cls.suite} takes no environment options, got {sorted(options)}")
+        return {}
 
     # ---- episode control ------------------------------------------------
     @abc.abstractmethod
@@ -102,11 +137,34 @@ class PointCloudEnv(abc.ABC):
 
     @abc.abstractmethod
     def step(self, action: np.ndarray) -> StepResult:
-        """Apply one action (already clipped to [-1, 1])."""
+        """Apply one action (already clipped to `action_low`..`action_high`)."""
 
-    @abc.abstractmethod
+    @property
+    def action_low(self) -> np.ndarray:
+        return -np.ones(self.action_dim, dtype=np.float32)
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return np.ones(self.action_dim, dtype=np.float32)
+
     def expert_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """The suite's expert for the current state, clipped to [-1, 1]."""
+        """A per-step expert's action for the current state, clipped to the action bounds."""
+        raise StampError(f"{self.suite} has no per-step expert; its expert drives whole episodes (run_expert)")
+
+    def run_expert(self, episode_seed: int, max_steps: int, on_step: StepCallback) -> None:
+        """Run one whole expert episode from the variation of `episode_seed`, reporting each step.
+
+        The default asks `expert_action` at every step for exactly `max_steps` steps; a suite whose
+        expert plans whole episodes (ManiSkill's motion planners) overrides it, stops where its plan
+        ends and raises `ExpertFailed` when it finds none.
+        """
+        obs = self.reset(episode_seed)
+        for _ in range(max_steps):
+            state = self.get_sim_state()
+            action = self.expert_action(obs)
+            result = self.step(action)
+            on_step(obs, state, action, result)
+            obs = result.obs
 
     @abc.abstractmethod
     def get_sim_state(self) -> np.ndarray:

@@ -62,7 +62,7 @@ class MetaWorldEnv(PointCloudEnv):
         return sorted(ALL_V3_ENVIRONMENTS)
 
     @classmethod
-    def default_obs_config(cls) -> ObsConfig:
+    def default_obs_config(cls, task: str | None = None) -> ObsConfig:
         return ObsConfig(camera="corner2", crop_low=METAWORLD_CROP_LOW, crop_high=METAWORLD_CROP_HIGH)
 
     @property

@@ -84,7 +84,7 @@ class MujocoDepthCamera:
 
     def cloud(self, data: mujoco.MjData) -> SampledCloud:
         pts, rgb = self.world_points(data)
-        return make_cloud(pts, self.box, self.config.num_points, rgb)
+        return make_cloud(pts, self.box, self.config.num_points, rgb, outliers=self.config.remove_outliers)
 
     def close(self) -> None:
         if self._renderer is not None:

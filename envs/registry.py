@@ -1,30 +1,46 @@
-"""Suite registry: `@register_suite("name")` on a `PointCloudEnv` subclass."""
+"""Suite registry: `@register_suite("name")` on a `PointCloudEnv` subclass, imported on first use.
+
+Each suite's adapter module imports its simulator (MetaWorld/MuJoCo, ManiSkill/SAPIEN), so
+the registry knows suites by name and imports an adapter only when its suite is asked for:
+a MetaWorld user never loads SAPIEN, and the other way round.
+"""
 
 from __future__ import annotations
 
-from typing import Callable
+import importlib
+from typing import Any, Callable
 
 from envs.base import ObsConfig, PointCloudEnv
 from stamp_ms.errors import StampError
 
-SUITES: dict[str, type[PointCloudEnv]] = {}
+# suite name -> the module whose import registers it
+SUITE_MODULES: dict[str, str] = {
+    "metaworld": "envs.metaworld_env",
+    "maniskill": "envs.maniskill_env",
+}
+SUITES: tuple[str, ...] = tuple(sorted(SUITE_MODULES))
+
+_CLASSES: dict[str, type[PointCloudEnv]] = {}
 
 
 def register_suite(name: str) -> Callable[[type[PointCloudEnv]], type[PointCloudEnv]]:
     def wrap(cls: type[PointCloudEnv]) -> type[PointCloudEnv]:
         cls.suite = name
-        SUITES[name] = cls
+        _CLASSES[name] = cls
         return cls
 
     return wrap
 
 
 def suite_class(suite: str) -> type[PointCloudEnv]:
-    if suite not in SUITES:
-        raise StampError(f"unknown suite {suite!r}; available suites: {', '.join(sorted(SUITES))}")
-    return SUITES[suite]
+    if suite not in SUITE_MODULES:
+        raise StampError(f"unknown suite {suite!r}; available suites: {', '.join(SUITES)}")
+    if suite not in _CLASSES:
+        importlib.import_module(SUITE_MODULES[suite])
+    return _CLASSES[suite]
 
 
-def make_env(suite: str, task: str, obs_config: ObsConfig | None = None) -> PointCloudEnv:
+def make_env(suite: str, task: str, obs_config: ObsConfig | None = None, env_options: dict[str, Any] | None = None) -> PointCloudEnv:
+    """The one constructor of adapters; `env_options` are the suite's own settings (e.g. ManiSkill's control mode)."""
     cls = suite_class(suite)
-    return cls(cls.canonical_task(task), obs_config or cls.default_obs_config())
+    return cls(cls.canonical_task(task), obs_config or cls.default_obs_config(), **cls.check_env_options(env_options or {}))

@@ -11,7 +11,7 @@ runs an episode never changes the episode.
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -29,12 +29,14 @@ class RolloutSpec:
     task: str
     obs: ObsConfig
     max_steps: int
+    env_options: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def from_collect_config(cls, config: dict[str, Any], source: str = "the checkpoint") -> "RolloutSpec":
         """From the collection config a dataset (and so every checkpoint trained on it) stores."""
         try:
-            spec = cls(suite=config["suite"], task=config["task"], obs=ObsConfig(**config["obs"]), max_steps=int(config["max_steps"]))
+            spec = cls(suite=config["suite"], task=config["task"], obs=ObsConfig(**config["obs"]), max_steps=int(config["max_steps"]),
+                       env_options=dict(config.get("env_options", {})))
         except (KeyError, TypeError, ValueError) as e:
             raise StampError(f"{source} does not say how its environment was built ({type(e).__name__}: {e}); "
                              "was its dataset written by datagen/collect.py?") from e
@@ -62,13 +64,13 @@ class PointCloudGymEnv(gym.Env):
 
     def __init__(self, spec: RolloutSpec) -> None:
         self.spec = spec
-        self.env = make_env(spec.suite, spec.task, spec.obs)
+        self.env = make_env(spec.suite, spec.task, spec.obs, spec.env_options)
         obs = self.env.reset(0)
         self.observation_space = gym.spaces.Dict({
             "point_cloud": gym.spaces.Box(-np.inf, np.inf, obs["point_cloud"].shape, np.float32),
             "agent_pos": gym.spaces.Box(-np.inf, np.inf, obs["agent_pos"].shape, np.float32),
         })
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.action_dim,), np.float32)
+        self.action_space = gym.spaces.Box(self.env.action_low, self.env.action_high, (self.env.action_dim,), np.float32)
         self.render_mode = "rgb_array"
         self.record_rgb = False
         self._t = 0
@@ -97,7 +99,7 @@ class PointCloudGymEnv(gym.Env):
     def step(self, action: np.ndarray):
         if self._ended:
             return self._last, 0.0, False, True, {"success": False, "step": self._t, "idle": True}
-        result = self.env.step(np.clip(action, -1.0, 1.0))
+        result = self.env.step(np.clip(action, self.env.action_low, self.env.action_high))
         self._t += 1
         self._ended = self._t >= self.spec.max_steps
         return self._obs(result.obs), result.reward, False, self._ended, self._info(result.success)

@@ -3,21 +3,55 @@
 Every artefact the project writes (datasets, collection parts, checkpoints, reports, videos) goes
 through `atomic_path`: the writer fills a hidden sibling `.tmp-<pid>-<name>` (same suffix, so
 format-sniffing writers such as imageio still work), which replaces `path` only if writing finished.
+A process killed mid-write leaves its temporary file behind (GBs for a paper-size checkpoint); the
+next write of the same path removes those of processes that no longer run.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary siblings of `path` left by killed writers (their PID is gone); returns them."""
+    path = Path(path)
+    pattern = re.compile(rf"^\.tmp-(\d+)-{re.escape(path.name)}$")
+    removed = []
+    if path.parent.is_dir():
+        for p in path.parent.glob(f".tmp-*-{path.name}"):
+            m = pattern.match(p.name)
+            if m and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
+                p.unlink(missing_ok=True)
+                removed.append(p)
+    return removed
+
+
+def is_disk_full(e: BaseException) -> bool:
+    """ENOSPC, also as h5py reports it (an OSError whose errno is unset but whose message says so)."""
+    return isinstance(e, OSError) and (e.errno == errno.ENOSPC or "No space left on device" in str(e))
 
 
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield the temporary path to write; on success it replaces `path`, on an error it is removed."""
     path = Path(path)
+    sweep_stale_temps(path)
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
     try:
         yield tmp

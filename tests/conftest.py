@@ -24,3 +24,15 @@ def reach_dataset(tmp_path_factory):
     r = run_cli("collect", "--task", "reach", "--episodes", "2", "--max-steps", "100", "--out", out)
     assert r.returncode == 0, r.stderr
     return out, r
+
+
+MANISKILL_ARGS = ("--suite", "maniskill", "--task", "PickCube-v1", "--episodes", "2", "--max-steps", "150")
+
+
+@pytest.fixture(scope="session")
+def maniskill_dataset(tmp_path_factory):
+    """A real 2-episode motion-planned PickCube-v1 collection, shared by the read-only tests."""
+    out = tmp_path_factory.mktemp("collect_maniskill") / "pick_cube.h5"
+    r = run_cli("collect", *MANISKILL_ARGS, "--out", out)
+    assert r.returncode == 0, r.stderr
+    return out, r

@@ -10,6 +10,8 @@ environments run them.
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -25,7 +27,7 @@ def rollout_spec(checkpoint: dict[str, Any], source: str = "the checkpoint", max
     """The environment a checkpoint's policy was trained for."""
     spec = RolloutSpec.from_collect_config((checkpoint.get("dataset") or {}).get("config") or {}, source)
     if max_steps is not None:
-        spec = RolloutSpec(spec.suite, spec.task, spec.obs, max_steps)
+        spec = dataclasses.replace(spec, max_steps=max_steps)
     return spec
 
 
@@ -42,7 +44,8 @@ class RolloutEvaluator:
 
     def run(self, policy: Policy, episodes: int, seed: int = 0, record: Sequence[int] = (), stop_on_success: bool = True,
             streaming: bool = True, keep_actions: bool = False, progress: bool = True, desc: str = "eval") -> EvalResult:
-        agent = PolicyAgent(policy, self.num_envs, self.device, streaming=streaming)
+        space = self.vec_env.single_action_space
+        agent = PolicyAgent(policy, self.num_envs, self.device, streaming=streaming, action_low=space.low, action_high=space.high)
         return run_episodes(self.vec_env, agent, eval_seeds(seed, episodes), stop_on_success=stop_on_success,
                             record=record, keep_actions=keep_actions, progress=progress, desc=desc)
 

@@ -32,7 +32,8 @@ from stamp_ms.atomic_files import write_json_atomic  # noqa: E402
 from stamp_ms.cli import positive_int, require_device, run_main  # noqa: E402
 from stamp_ms.data import read_info  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
-from stamp_ms.models import POLICIES, UNET_PRESETS, make_config  # noqa: E402
+from stamp_ms.models import POLICIES, UNET_PRESETS, PolicyConfig, make_config  # noqa: E402
+from stamp_ms.output_lock import exclusive_output  # noqa: E402
 from train.evaluation import RolloutEvaluator, format_table, rollout_spec  # noqa: E402
 from train.trainer import TrainConfig, Trainer  # noqa: E402
 
@@ -94,6 +95,13 @@ def main() -> int:
     tcfg = TrainConfig(data=str(args.data), out=str(args.out), epochs=args.epochs, steps=args.steps, batch_size=args.batch_size,
                        stretch=args.stretch, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed, device=args.device,
                        num_workers=args.workers, save_every=args.save_every, eval_every=args.eval_every)
+    if int(os.environ.get("RANK", 0)) == 0:  # one writer per --out: a second training into it refuses at once
+        with exclusive_output(args.out, "a training run", directory=True):
+            return train(args, tcfg, pcfg)
+    return train(args, tcfg, pcfg)
+
+
+def train(args: argparse.Namespace, tcfg: TrainConfig, pcfg: PolicyConfig) -> int:
     latest = args.out / "latest.pt"
     if latest.exists() and not args.resume:
         raise StampError(f"{latest} exists; pass --resume to continue it, or choose another --out (nothing was overwritten)")

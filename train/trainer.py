@@ -8,9 +8,11 @@ processes trains like one process on the same global batch.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
+import pickle
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,7 +25,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from stamp_ms.atomic_files import atomic_path
+from stamp_ms.atomic_files import atomic_path, is_disk_full, write_text_atomic
 from stamp_ms.config_diff import config_differences
 from stamp_ms.data import MinMaxNormalizer, WindowConfig, WindowDataset, read_info
 from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
@@ -115,6 +117,7 @@ class Trainer:
         self.dataset = StretchDataset(tcfg.data, wcfg, split="train", stretch=tcfg.stretch)
         if len(self.dataset.demos) == 0:
             raise StampError(f"{tcfg.data} has no demos in mask/train")
+        WindowDataset(tcfg.data, wcfg, split=None).check_values()  # NaN, missing or unreadable arrays: now, not hours in
         actions, states = self.dataset.all_actions(), self.dataset.all_obs("agent_pos")
         num_points = self.dataset.obs_shape("point_cloud")[0]
         pcfg = PolicyConfig.from_dict({**pcfg.to_dict(), "action_dim": actions.shape[1], "state_dim": states.shape[1], "num_points": num_points})
@@ -133,6 +136,8 @@ class Trainer:
         self.rollout_hook = rollout_hook
         self.out = Path(tcfg.out)
         self._writer = None
+        self._saved: dict[str, int] = {}  # checkpoint name -> the step it holds on disk (known to this process)
+        self._purge_step: int | None = None  # set on resume: TensorBoard hides events from there on
 
     def _lr_factor(self, step: int) -> float:
         w = self.tcfg.warmup_steps
@@ -142,13 +147,17 @@ class Trainer:
         return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
     # ---- checkpoints ----------------------------------------------------
+    def checkpoint_dataset(self) -> dict[str, Any]:
+        """The dataset's metadata a checkpoint carries: how to rebuild its environment, and its identity for --resume."""
+        return {"path": self.info.path, "suite": self.info.suite, "task": self.info.task, "env_args": self.info.env_args,
+                "config": self.info.config, "num_demos": self.info.num_demos}
+
     def checkpoint(self) -> dict[str, Any]:
         return {
             "format": CKPT_FORMAT,
             "policy_config": self.pcfg.to_dict(),
             "train_config": self.tcfg.to_dict(),
-            "dataset": {"path": self.info.path, "suite": self.info.suite, "task": self.info.task, "env_args": self.info.env_args,
-                        "config": self.info.config, "num_demos": self.info.num_demos},
+            "dataset": self.checkpoint_dataset(),
             "model": self.policy.state_dict(),
             "ema": self.ema.state_dict(),
             "optimizer": self.opt.state_dict(),
@@ -157,13 +166,36 @@ class Trainer:
         }
 
     def save(self, name: str) -> Path:
-        self.out.mkdir(parents=True, exist_ok=True)
-        with atomic_path(self.out / name) as tmp:
-            torch.save(self.checkpoint(), tmp)
-        return self.out / name
+        """Write `name` atomically; a failed write (a full disk) is a StampError saying what the old file still holds."""
+        path = self.out / name
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+                torch.save(self.checkpoint(), fh)  # through a Python file: ENOSPC is an OSError, not torch's "unexpected pos"
+        except OSError as e:
+            raise StampError(self._unsaved(path, e)) from e
+        self._saved[name] = self.state.step
+        return path
+
+    def _unsaved(self, path: Path, e: OSError) -> str:
+        full = is_disk_full(e) or e.errno == errno.EDQUOT
+        what = "the disk is full" if full else f"cannot write ({e.strerror or e})"
+        if path.name in self._saved:
+            kept = f"{path.name} is untouched: it holds step {self._saved[path.name]}"
+        else:
+            kept = f"the previous {path.name} is untouched" if path.exists() else f"no {path.name} was written"
+        latest = self._saved.get("latest.pt")
+        again = f"run the same command with --resume to continue from step {latest}" if latest is not None else "run the same command again"
+        fix = "free space on that disk" if full else f"make {self.out} writable"
+        return (f"{what} while writing {path} at step {self.state.step}; {kept} (a checkpoint replaces the old one only "
+                f"once written in full). {fix[0].upper() + fix[1:]} (or choose another --out), then {again}.")
 
     def load(self, path: str | os.PathLike) -> None:
         ck = load_checkpoint(path)
+        diffs = config_differences(_dataset_identity(ck["dataset"]), _dataset_identity(self.checkpoint_dataset()))
+        if diffs:
+            raise StampError(f"{path} was trained on another dataset ({ck['dataset'].get('path')}):\n  " + "\n  ".join(diffs)
+                             + f"\nResume with --data {ck['dataset'].get('path')}, or choose another --out.")
         diffs = config_differences(ck["policy_config"], self.pcfg.to_dict())
         if diffs:
             raise StampError(f"{path} was trained with another policy config:\n  " + "\n  ".join(diffs)
@@ -173,6 +205,31 @@ class Trainer:
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
         self.state = TrainState(**ck["state"])
+        self._saved["latest.pt"] = self.state.step
+        self._purge_step = self.state.step + 1
+        if self.rank == 0:
+            self._drop_log_past(self.state)
+
+    def _drop_log_past(self, st: TrainState) -> None:
+        """After a kill, metrics.jsonl may run past the checkpoint: keep what the checkpoint covers (train lines up to
+        its step, evaluations in its history), so that the resumed log is an uninterrupted run's with no step twice."""
+        log = self.out / "metrics.jsonl"
+        if not log.exists():
+            return
+        evaluated = {h["step"] for h in st.history}
+        lines = log.read_text().splitlines(keepends=True)
+        keep = []
+        for line in lines:
+            try:
+                m = json.loads(line)
+                step = int(m["step"])
+            except (json.JSONDecodeError, TypeError, KeyError, ValueError):
+                continue  # half a line, cut by the kill
+            covered = step in evaluated if any(k.startswith("eval/") for k in m) else step <= st.step
+            if covered:
+                keep.append(line if line.endswith("\n") else line + "\n")
+        if keep != lines:
+            write_text_atomic(log, "".join(keep))
 
     # ---- logging --------------------------------------------------------
     def _log(self, scalars: dict[str, float]) -> None:
@@ -181,7 +238,7 @@ class Trainer:
         if self._writer is None:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._writer = SummaryWriter(str(self.out / "tb"))
+            self._writer = SummaryWriter(str(self.out / "tb"), purge_step=self._purge_step)
         for k, v in scalars.items():
             self._writer.add_scalar(k, v, self.state.step)
         with open(self.out / "metrics.jsonl", "a") as fh:
@@ -214,6 +271,9 @@ class Trainer:
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 gnorm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), tcfg.grad_clip).item()
+                if not (math.isfinite(gnorm) and math.isfinite(logs["loss"])):  # both already synced scalars
+                    bar.close()
+                    raise StampError(self._diverged(logs["loss"], gnorm))
                 self.opt.step()
                 self.sched.step()
                 self.ema.update(self.policy)
@@ -247,6 +307,15 @@ class Trainer:
             self._writer.close()
         return st
 
+    def _diverged(self, loss: float, gnorm: float) -> str:
+        latest = self._saved.get("latest.pt")
+        kept = (f"{self.out / 'latest.pt'} keeps step {latest}, the last finite state" if latest is not None
+                else "no checkpoint was written yet")
+        return (f"training diverged at step {self.state.step + 1}: the loss is {loss:.4g}, the gradient norm {gnorm:.4g}: "
+                f"not finite. Training stopped before applying this update; {kept}. A run is deterministic, so resuming "
+                "diverges again: lower --lr or raise --warmup-steps and train into a new --out, and check the data "
+                f"(python datagen/inspect.py {self.tcfg.data}).")
+
     def model_loss(self, batch: dict[str, torch.Tensor], noise: FlowNoise) -> tuple[torch.Tensor, dict[str, Any]]:
         """The loss through `self.model`: the policy itself, or its DDP wrapper (Policy.forward is compute_loss)."""
         teacher = self.ema.model if self.pcfg.teacher == "ema" else None
@@ -272,12 +341,22 @@ class Trainer:
         return metrics
 
 
+def _dataset_identity(d: dict[str, Any]) -> dict[str, Any]:
+    """What makes two datasets the same for --resume: not the path (a moved file is the same data)."""
+    return {k: d.get(k) for k in ("suite", "task", "config", "num_demos")}
+
+
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a checkpoint without running code: `weights_only=True` unpickles tensors and plain data only
+    (all a stamp-ms checkpoint holds), so a file carrying other objects is refused, never executed."""
     p = Path(path)
     if not p.exists():
         raise StampError(f"checkpoint {p} does not exist")
     try:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise StampError(f"{p} was refused: it holds Python objects other than tensors and plain data, and loading "
+                         "it could run code. stamp-ms checkpoints never do; use one written by train/run.py.") from e
     except Exception as e:  # torch raises several types for a damaged file
         raise StampError(f"{p} is not a readable checkpoint ({type(e).__name__}: {e}); it may be truncated") from e
     if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT or "policy_config" not in ck:

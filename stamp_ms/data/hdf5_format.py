@@ -2,7 +2,7 @@
 
     data/                  attrs: total, env_args (JSON), stamp_ms_* metadata
       demo_K/              attrs: num_samples, seed, success, expert, ...
-        actions (T, D_a)  rewards (T,)  dones (T,)  states (T, D_sim)
+        actions (T, D_a)  rewards (T,)  dones (T,)  states (T, D_sim)  [final_state (D_sim,)]
         obs/point_cloud (T, N, 3)  obs/agent_pos (T, D_s)  obs/full_state (T, D_f)  [obs/point_rgb]
     mask/train, mask/valid  demo names
 
@@ -40,6 +40,7 @@ class Episode:
     obs: dict[str, np.ndarray]
     states: np.ndarray | None = None
     attrs: dict[str, Any] = field(default_factory=dict)
+    final_state: np.ndarray | None = None  # the state after the last action (ManiSkill's T+1-th env state)
 
     def __post_init__(self) -> None:
         t = len(self.actions)
@@ -99,6 +100,8 @@ def write_episode(group: h5py.Group, ep: Episode) -> None:
     _put(group, "dones", ep.dones.astype(np.uint8))
     if ep.states is not None:
         _put(group, "states", ep.states.astype(np.float64))
+    if ep.final_state is not None:
+        group.create_dataset("final_state", data=np.asarray(ep.final_state, dtype=np.float64))
     obs = group.create_group("obs")
     for key, arr in ep.obs.items():
         _put(obs, key, arr)
@@ -121,14 +124,45 @@ def decode_attr(v: Any) -> Any:
     return v
 
 
+def read_array(demo: h5py.Group, key: str, sel: Any = (), *, finite: bool = False) -> np.ndarray:
+    """`demo[key][sel]` (key e.g. "actions" or "obs/point_cloud"), where the faults of a damaged file become a
+    DatasetError naming the file, the demo and the array instead of a KeyError or h5py's bare OSError: a missing
+    array (an incomplete demo), a chunk that no longer decompresses and, with `finite`, NaN/inf values (which
+    would train a NaN model). Names are looked up only on an error: this sits on the training read path."""
+    try:
+        ds = demo[key]
+    except KeyError:
+        have = sorted(k for k in demo if k != "obs") + [f"obs/{k}" for k in demo.get("obs", {})]
+        raise _demo_error(demo, f"has no {key} (it has {', '.join(have) or 'no arrays'}); the demo is incomplete") from None
+    try:
+        arr = ds[sel]
+    except OSError as e:  # "Can't synchronously read data (filter returned failure during read)" and kin
+        raise _demo_error(demo, f"cannot be read ({e}); the file is corrupt there", key) from e
+    if finite and arr.dtype.kind in "fc":
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            whole = isinstance(sel, tuple) and not sel and arr.ndim > 0
+            first = f" (first at step {int(np.argwhere(bad)[0][0])})" if whole else ""
+            raise _demo_error(demo, f"holds NaN/inf values{first}; training on them gives a NaN model", key)
+    return arr
+
+
+def _demo_error(demo: h5py.Group, problem: str, key: str | None = None) -> DatasetError:
+    name = demo.name.rsplit("/", 1)[-1]
+    where = f"{name}/{key}" if key else name
+    return DatasetError(f"{demo.file.filename}: {where} {problem}. Re-collect the dataset, or drop {name} from it "
+                        f"(delete the group data/{name} and its name in mask/train and mask/valid).")
+
+
 def read_episode(group: h5py.Group, keys: Iterable[str] | None = None) -> Episode:
     obs_keys = list(keys) if keys is not None else list(group["obs"].keys())
     return Episode(
-        actions=group["actions"][()],
-        rewards=group["rewards"][()],
-        dones=group["dones"][()],
-        states=group["states"][()] if "states" in group else None,
-        obs={k: group["obs"][k][()] for k in obs_keys},
+        actions=read_array(group, "actions"),
+        rewards=read_array(group, "rewards"),
+        dones=read_array(group, "dones"),
+        states=read_array(group, "states") if "states" in group else None,
+        final_state=read_array(group, "final_state") if "final_state" in group else None,
+        obs={k: read_array(group, f"obs/{k}") for k in obs_keys},
         attrs={k: decode_attr(v) for k, v in group.attrs.items()},
     )
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from stamp_ms.data.hdf5_format import demo_keys, open_dataset
+from stamp_ms.data.hdf5_format import demo_keys, open_dataset, read_array
 from stamp_ms.errors import DatasetError
 
 
@@ -61,9 +61,9 @@ class WindowDataset(Dataset):
                     raise DatasetError(f"{self.path} has no mask/{split}; splits available: {list(f.get('mask', {}).keys())}")
                 chosen = {n.decode() if isinstance(n, bytes) else n for n in f[f"mask/{split}"][()]}
                 names = [n for n in names if n in chosen]
-            missing = [k for k in cfg.obs_keys if names and k not in f[f"data/{names[0]}/obs"]]
+            missing = [k for k in cfg.obs_keys if names and f"obs/{k}" not in f[f"data/{names[0]}"]]
             if missing:
-                raise DatasetError(f"{self.path} has no obs/{missing[0]}; it has {list(f[f'data/{names[0]}/obs'].keys())}")
+                raise DatasetError(f"{self.path} has no obs/{missing[0]}; it has {list(f[f'data/{names[0]}'].get('obs', {}).keys())}")
             self.demos = names
             self.lengths = [int(f[f"data/{n}"].attrs["num_samples"]) for n in names]
         self.index = [(d, t) for d, n in enumerate(self.lengths) for t in range(n)]
@@ -90,12 +90,12 @@ class WindowDataset(Dataset):
         out: dict[str, np.ndarray] = {}
         lo, hi = int(idx["frames"][0]), int(idx["frames"][-1]) + 1
         for key in self.cfg.obs_keys:
-            block = g["obs"][key][lo:hi]  # one contiguous read
+            block = read_array(g, f"obs/{key}", np.s_[lo:hi])  # one contiguous read
             out[key] = block[idx["frames"] - lo]
         out["timesteps"] = idx["frames"].astype(np.int64)
         a_lo = int(min(idx["past"][0], t)) if self.cfg.past_actions else t
         a_hi = int(idx["future"][-1]) + 1
-        acts = g["actions"][a_lo:a_hi]
+        acts = read_array(g, "actions", np.s_[a_lo:a_hi])
         past = acts[idx["past"] - a_lo] if self.cfg.past_actions else acts[:0]
         out["past_actions"] = np.where(idx["past_valid"][:, None], past, 0.0).astype(np.float32)
         out["past_action_mask"] = idx["past_valid"]
@@ -111,11 +111,21 @@ class WindowDataset(Dataset):
         """Shape of one frame of obs/`key` (e.g. (N, 3) for point_cloud)."""
         return tuple(self._h5()[f"data/{self.demos[0]}/obs/{key}"].shape[1:])
 
+    def check_values(self) -> None:
+        """Refuse, before any training, a demo whose window arrays are missing, unreadable or hold NaN/inf: NaN trains
+        a NaN model without a word, and a damaged chunk would fail hours in. Reads demo by demo (one in memory)."""
+        f = self._h5()
+        for n in self.demos:
+            for key in (*(f"obs/{k}" for k in self.cfg.obs_keys), "actions"):
+                read_array(f[f"data/{n}"], key, finite=True)
+
     def all_actions(self) -> np.ndarray:
         """Every action of the selected demos, for fitting the normaliser."""
-        f = self._h5()
-        return np.concatenate([f[f"data/{n}/actions"][()] for n in self.demos])
+        return self._all("actions")
 
     def all_obs(self, key: str) -> np.ndarray:
+        return self._all(f"obs/{key}")
+
+    def _all(self, key: str) -> np.ndarray:
         f = self._h5()
-        return np.concatenate([f[f"data/{n}/obs/{key}"][()] for n in self.demos])
+        return np.concatenate([read_array(f[f"data/{n}"], key) for n in self.demos])

@@ -1,4 +1,9 @@
-"""Workspace crop and farthest-point sampling (Open3D) to a fixed number of points."""
+"""Workspace crop, optional outlier removal and farthest-point sampling (Open3D) to a fixed number of points.
+
+The sampler also returns which input point each sample is (Open3D returns points only; the input's
+index rides along in the normals channel, which `SelectByIndex` copies), so colours, segmentation
+labels or anything else per point can follow the selection exactly.
+"""
 
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ class SampledCloud:
     points: np.ndarray  # (N, 3) float32
     rgb: np.ndarray | None  # (N, 3) uint8
     num_padded: int
+    indices: np.ndarray  # (N,) int64: which input point each sample is (into make_cloud's input)
 
 
 def crop(points: np.ndarray, box: CropBox, rgb: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -59,21 +65,41 @@ def farthest_point_sample(points: np.ndarray, num_points: int, rgb: np.ndarray |
         )
     if n_in <= num_points:
         idx = np.arange(num_points) % n_in
-        pts = points[idx]
-        col = rgb[idx] if rgb is not None else None
-        return SampledCloud(pts.astype(np.float32), col, num_points - n_in)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    if rgb is not None:
-        pcd.colors = o3d.utility.Vector3dVector(rgb.astype(np.float64) / 255.0)
+        return SampledCloud(points[idx].astype(np.float32), rgb[idx] if rgb is not None else None, num_points - n_in, idx)
+    pcd = _open3d_cloud(points)
     down = pcd.farthest_point_down_sample(num_points)
-    pts = np.asarray(down.points, dtype=np.float32)
-    col = np.rint(np.asarray(down.colors) * 255.0).astype(np.uint8) if rgb is not None else None
-    return SampledCloud(pts, col, 0)
+    idx = np.asarray(down.normals)[:, 0].astype(np.int64)
+    return SampledCloud(np.asarray(down.points, dtype=np.float32), rgb[idx] if rgb is not None else None, 0, idx)
 
 
-def make_cloud(points: np.ndarray, box: CropBox, num_points: int, rgb: np.ndarray | None = None) -> SampledCloud:
-    """Crop to the workspace, then FPS to `num_points`: the observation every adapter returns."""
+def _open3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    """An Open3D cloud whose normals' x component is each point's index."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    tag = np.zeros((len(points), 3))
+    tag[:, 0] = np.arange(len(points))
+    pcd.normals = o3d.utility.Vector3dVector(tag)
+    return pcd
+
+
+def remove_outliers(points: np.ndarray, neighbours: int = 20, std_ratio: float = 2.0) -> np.ndarray:
+    """Indices of the points Open3D's statistical outlier removal keeps (stray depth pixels at edges)."""
+    if len(points) <= neighbours:
+        return np.arange(len(points))
+    _, kept = _open3d_cloud(points).remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
+    return np.asarray(kept, dtype=np.int64)
+
+
+def make_cloud(points: np.ndarray, box: CropBox, num_points: int, rgb: np.ndarray | None = None,
+               outliers: bool = False, keep: np.ndarray | None = None) -> SampledCloud:
+    """Crop to the workspace (and to `keep`, a mask from the suite's own filters), optionally drop
+    statistical outliers, then FPS to `num_points`: the observation every adapter returns."""
     if not np.all(np.isfinite(points)):
         raise PointCloudError("the back-projected cloud has NaN/inf points: the depth image is invalid. Nothing was stored.")
-    kept, kept_rgb = crop(points, box, rgb)
-    return farthest_point_sample(kept, num_points, kept_rgb)
+    mask = box.contains(points)
+    if keep is not None:
+        mask &= keep
+    kept = np.flatnonzero(mask)
+    if outliers and len(kept):
+        kept = kept[remove_outliers(points[kept])]
+    s = farthest_point_sample(points[kept], num_points, rgb[kept] if rgb is not None else None)
+    return SampledCloud(s.points, s.rgb, s.num_padded, kept[s.indices])

@@ -29,8 +29,13 @@ def chunk_noise(noise_key: int, chunk: int, horizon: int, action_dim: int) -> to
 
 
 class PolicyAgent:
-    def __init__(self, policy: Policy, num_envs: int, device: str | torch.device = "cpu", streaming: bool = True) -> None:
+    def __init__(self, policy: Policy, num_envs: int, device: str | torch.device = "cpu", streaming: bool = True,
+                 action_low: np.ndarray | float = -1.0, action_high: np.ndarray | float = 1.0) -> None:
+        """`action_low`/`action_high`: the environment's bounds, which planned actions are clipped to
+        (MetaWorld's [-1, 1]; ManiSkill's joint limits in pd_joint_pos)."""
         self.policy = policy.to(device).eval()
+        self.action_low = np.asarray(action_low, dtype=np.float32)
+        self.action_high = np.asarray(action_high, dtype=np.float32)
         self.cfg = policy.cfg
         self.device = torch.device(device)
         self.num_envs = num_envs
@@ -96,7 +101,7 @@ class PolicyAgent:
         self._observe(obs, ids)
         plan = np.array([e for e in ids if not self.pending[e]], dtype=np.int64)
         if len(plan):
-            chunks = np.clip(self._plan(plan), -1.0, 1.0)
+            chunks = np.clip(self._plan(plan), self.action_low, self.action_high)
             for e, chunk in zip(plan, chunks):
                 self.pending[e] = list(chunk[: self.cfg.n_action_steps])
                 self.chunks[e] += 1

@@ -65,3 +65,29 @@ def test_bad_zarr_and_existing_output_are_refused(tmp_path):
     assert r.returncode == 2 and "left untouched" in r.stderr and existing.read_bytes() == b"precious"
     r = run_cli("convert", "--from", "dp3-zarr", tmp_path / "nope.zarr", "--out", tmp_path / "n.h5")
     assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+def test_zarr_with_pickled_objects_is_refused_unread(tmp_path):
+    import numcodecs
+
+    src = tmp_path / "hostile.zarr"
+    write_dp3_zarr(src)
+    marker = tmp_path / "code_ran"
+    root = zarr.open(str(src), mode="a")
+    del root["data/state"]
+    arr = root.create_dataset("data/state", shape=(1,), dtype=object, object_codec=numcodecs.Pickle())
+    arr[0] = _Payload(str(marker))
+    assert not marker.exists()  # writing pickles it; nothing has run yet
+    r = run_cli("convert", "--from", "dp3-zarr", src, "--out", tmp_path / "h.h5")
+    assert r.returncode == 2 and "refused unread" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not marker.exists() and not (tmp_path / "h.h5").exists()
+
+
+class _Payload:
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))

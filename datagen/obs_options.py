@@ -1,0 +1,41 @@
+"""The observation options that datagen/collect.py and datagen/convert.py share (camera, crop, points, ...)."""
+
+from __future__ import annotations
+
+import argparse
+
+from envs import ObsConfig, suite_class
+from stamp_ms.cli import positive_int
+from stamp_ms.errors import StampError
+
+
+def add_observation_arguments(g: argparse._ActionsContainer) -> None:
+    """--camera, --width, --height, --num-points, --crop-low/--crop-high, --rgb, --remove-outliers (defaults: the suite's)."""
+    g.add_argument("--camera", help="camera name (metaworld default: corner2)")
+    g.add_argument("--width", type=positive_int, help="depth image width (default 128)")
+    g.add_argument("--height", type=positive_int, help="depth image height (default 128)")
+    g.add_argument("--num-points", type=positive_int, help="points per cloud after farthest-point sampling (default 1024)")
+    g.add_argument("--crop-low", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box low corner, world frame (m)")
+    g.add_argument("--crop-high", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box high corner, world frame (m)")
+    g.add_argument("--rgb", action="store_true", help="also store point colours (obs/point_rgb)")
+    g.add_argument("--remove-outliers", action="store_true",
+                   help="drop stray points with Open3D's statistical outlier removal (20 neighbours, 2 std) before sampling")
+
+
+def obs_config_from_args(suite: str, args: argparse.Namespace, task: str | None = None) -> ObsConfig:
+    """The suite's default observation for `task`, with what the command line set."""
+    d = suite_class(suite).default_obs_config(task)
+    overrides = {
+        "camera": args.camera,
+        "width": args.width,
+        "height": args.height,
+        "num_points": args.num_points,
+        "crop_low": tuple(args.crop_low) if args.crop_low else None,
+        "crop_high": tuple(args.crop_high) if args.crop_high else None,
+    }
+    kwargs = {**d.__dict__, **{k: v for k, v in overrides.items() if v is not None}, "rgb": args.rgb or d.rgb,
+              "remove_outliers": args.remove_outliers or d.remove_outliers}
+    try:
+        return ObsConfig(**kwargs)
+    except ValueError as e:
+        raise StampError(str(e)) from e

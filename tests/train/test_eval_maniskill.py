@@ -1,0 +1,43 @@
+"""A policy trained on ManiSkill demos is evaluated in ManiSkill worker processes, in the env's own action units."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from stamp_ms.models import make_config
+from tests.conftest import REPO
+from train.evaluation import RolloutEvaluator, rollout_spec
+from train.trainer import TrainConfig, Trainer, policy_from_checkpoint
+
+
+@pytest.fixture(scope="module")
+def maniskill_checkpoint(maniskill_dataset, tmp_path_factory):
+    data, _ = maniskill_dataset
+    out = tmp_path_factory.mktemp("maniskill_ckpt")
+    tcfg = TrainConfig(data=str(data), out=str(out), steps=4, batch_size=16, lr=1e-3, warmup_steps=2, eval_every=0)
+    Trainer(tcfg, make_config("stamp", "tiny")).train(progress=False)
+    return out / "latest.pt"
+
+
+def test_eval_runs_maniskill_in_workers_with_joint_targets(maniskill_checkpoint, maniskill_dataset, tmp_path):
+    r = subprocess.run([sys.executable, "train/eval.py", "--ckpt", str(maniskill_checkpoint), "--episodes", "2", "--num-envs", "2",
+                        "--max-steps", "8", "--full-episodes", "--json", str(tmp_path / "eval.json"),
+                        "--video", str(tmp_path / "videos"), "--quiet"],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "eval.json").read_text())
+    assert rep["suite"] == "maniskill" and rep["task"] == "PickCube-v1" and rep["episodes"] == 2
+    assert all(e["length"] == 8 for e in rep["per_episode"])
+    assert len(list((tmp_path / "videos").glob("*.mp4"))) == 1
+
+
+def test_actions_are_joint_targets_not_clipped_to_unit_range(maniskill_checkpoint):
+    policy, ck = policy_from_checkpoint(maniskill_checkpoint)
+    with RolloutEvaluator(rollout_spec(ck, max_steps=4), num_envs=1) as ev:
+        res = ev.run(policy, 1, keep_actions=True, progress=False, stop_on_success=False)
+    acts = np.stack(res.episodes[0].actions)
+    # PickCube's demos hold joint 4 near -2 rad (its range is [-3.07, -0.07]); a [-1, 1] clip would pin it at -1
+    assert acts.shape == (4, 8) and acts[:, 3].min() < -1.2, acts[:, 3]
