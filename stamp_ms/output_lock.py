@@ -18,16 +18,16 @@ from typing import Iterator
 from stamp_ms.errors import StampError
 
 
-def lock_path(out: str | os.PathLike, directory: bool) -> Path:
-    """`DIR/.lock` inside a directory output (a training run); `OUT.lock` beside a file output (a dataset)."""
+def lock_path(out: str | os.PathLike) -> Path:
+    """`OUT.lock` beside the output (a dataset file or a training directory), so that taking it creates neither."""
     out = Path(out)
-    return out / ".lock" if directory else out.with_name(out.name + ".lock")
+    return out.with_name(out.name + ".lock")
 
 
 @contextmanager
-def exclusive_output(out: str | os.PathLike, what: str, directory: bool = False) -> Iterator[Path]:
+def exclusive_output(out: str | os.PathLike, what: str) -> Iterator[Path]:
     """Hold the lock of `out` for the body; another holder makes this raise a StampError naming it."""
-    path = lock_path(out, directory)
+    path = lock_path(out)
     while True:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)

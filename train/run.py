@@ -96,7 +96,7 @@ def main() -> int:
                        stretch=args.stretch, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed, device=args.device,
                        num_workers=args.workers, save_every=args.save_every, eval_every=args.eval_every)
     if int(os.environ.get("RANK", 0)) == 0:  # one writer per --out: a second training into it refuses at once
-        with exclusive_output(args.out, "a training run", directory=True):
+        with exclusive_output(args.out, "a training run"):
             return train(args, tcfg, pcfg)
     return train(args, tcfg, pcfg)
 

@@ -38,7 +38,7 @@ def test_second_collection_into_the_same_output_refuses_at_once(tmp_path):
     assert r.returncode == 2 and f"in use by pid {first.pid}" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert time.time() - t0 < 60  # refused at start, not after collecting
     assert first.wait(timeout=600) == 0
-    assert not lock_path(out, directory=False).exists()
+    assert not lock_path(out).exists()
 
 
 def test_second_training_into_the_same_out_refuses(tmp_path, reach_dataset):
@@ -48,13 +48,13 @@ def test_second_training_into_the_same_out_refuses(tmp_path, reach_dataset):
             "--rollout-episodes", "0", "--final-episodes", "0", "--out", str(out)]
     first = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert _wait_for(lambda: lock_path(out, directory=True).exists())
+        assert _wait_for(lambda: lock_path(out).exists())
         r = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=300)
         assert r.returncode == 2 and "in use by pid" in r.stderr and "Traceback" not in r.stderr, r.stderr
     finally:
         first.kill()
         first.wait()
-    with exclusive_output(out, "a test", directory=True):  # the killed holder's lock never blocks
+    with exclusive_output(out, "a test"):  # the killed holder's lock never blocks
         pass
 
 
@@ -69,7 +69,7 @@ def test_lock_of_a_killed_process_never_blocks(tmp_path):
             pass
     holder.send_signal(signal.SIGKILL)
     holder.wait()
-    assert lock_path(out, directory=False).exists()  # left behind by kill -9 ...
+    assert lock_path(out).exists()  # left behind by kill -9 ...
     with exclusive_output(out, "a test"):  # ... and taken at once
         pass
 
