@@ -84,7 +84,7 @@ def test_corrupt_or_foreign_checkpoints_are_refused_clearly(checkpoint, tmp_path
     ck["dataset"]["config"]["suite"] = "adroit"
     torch.save(ck, tmp_path / "adroit.pt")
     r = run_eval("--ckpt", tmp_path / "adroit.pt", "--episodes", 1)
-    assert r.returncode == 2 and "suite 'adroit'" in r.stderr and "available suites: metaworld" in r.stderr
+    assert r.returncode == 2 and "suite 'adroit'" in r.stderr and "available suites: maniskill, metaworld" in r.stderr
     r = run_eval("--ckpt", tmp_path / "missing.pt")
     assert r.returncode == 2 and "does not exist" in r.stderr
     r = run_eval("--ckpt", checkpoint, "--num-envs", 0)
