@@ -90,15 +90,12 @@ def remove_outliers(points: np.ndarray, neighbours: int = 20, std_ratio: float =
 
 
 def make_cloud(points: np.ndarray, box: CropBox, num_points: int, rgb: np.ndarray | None = None,
-               outliers: bool = False, keep: np.ndarray | None = None) -> SampledCloud:
-    """Crop to the workspace (and to `keep`, a mask from the suite's own filters), optionally drop
-    statistical outliers, then FPS to `num_points`: the observation every adapter returns."""
+               outliers: bool = False) -> SampledCloud:
+    """Crop to the workspace, optionally drop statistical outliers, then FPS to `num_points`:
+    the observation every adapter returns."""
     if not np.all(np.isfinite(points)):
         raise PointCloudError("the back-projected cloud has NaN/inf points: the depth image is invalid. Nothing was stored.")
-    mask = box.contains(points)
-    if keep is not None:
-        mask &= keep
-    kept = np.flatnonzero(mask)
+    kept = np.flatnonzero(box.contains(points))
     if outliers and len(kept):
         kept = kept[remove_outliers(points[kept])]
     s = farthest_point_sample(points[kept], num_points, rgb[kept] if rgb is not None else None)
