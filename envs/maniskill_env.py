@@ -96,6 +96,49 @@ _DEFAULT_OPTIONS = {"control_mode": PLANNING_CONTROL_MODE, "sim_backend": "physx
 _ROBOT_SUBSTITUTES = {"panda_wristcam": "panda"}
 
 
+def env_kwargs(task: str, obs: ObsConfig, control_mode: str, sim_backend: str, robot_uids: str, num_envs: int = 1) -> dict[str, Any]:
+    """`gym.make` arguments of a ManiSkill env observed as `obs` says (the `workspace` camera replaces `base_camera`'s pose)."""
+    view = WORKSPACE_VIEWS.get(task, _NEAR)
+    camera = view.sensor_config(obs.width, obs.height) if obs.camera == "workspace" else {"width": obs.width, "height": obs.height}
+    return {"obs_mode": "pointcloud", "num_envs": num_envs, "sim_backend": sim_backend, "control_mode": control_mode,
+            "robot_uids": robot_uids, "render_mode": "rgb_array", "sensor_configs": {"base_camera": camera}}
+
+
+def segment_groups(sim: Any) -> tuple[dict[str, np.ndarray], dict[int, str]]:
+    """Segmentation ids of the background, the robot and the task's objects in a ManiSkill scene, and each id's name."""
+    robot, background, objects = [], [], []
+    hidden = {id(o) for o in getattr(sim, "_hidden_objects", [])}
+    for sid, obj in sim.segmentation_id_map.items():
+        if isinstance(obj, Link):
+            robot.append(sid)
+        elif isinstance(obj, Actor) and obj.name in BACKGROUND_ACTORS:
+            background.append(sid)
+        elif isinstance(obj, Actor) and id(obj) not in hidden:
+            objects.append(sid)
+    groups = {"robot": np.array(robot, dtype=np.int64), "background": np.array(background, dtype=np.int64),
+              "objects": np.array(objects, dtype=np.int64)}
+    return groups, {sid: obj.name for sid, obj in sim.segmentation_id_map.items()}
+
+
+def foreground(pointcloud: dict[str, torch.Tensor], background: np.ndarray) -> torch.Tensor:
+    """(E, P) bool: valid pixels (w > 0) not on the table or ground (by segmentation id; a height cut where the
+    scene has neither). The crop box and the sampling come after."""
+    xyzw = pointcloud["xyzw"]
+    keep = xyzw[..., 3] > 0
+    if len(background):
+        seg = pointcloud["segmentation"][..., 0]
+        return keep & ~torch.isin(seg, torch.as_tensor(background, dtype=seg.dtype, device=seg.device))
+    return keep & (xyzw[..., 2] > TABLE_TOP_Z + 1e-3)
+
+
+def agent_state(raw: dict[str, Any], sim: Any) -> torch.Tensor:
+    """Proprioception (E, D_s): joint positions and velocities, and the TCP pose (forward kinematics of the joints)."""
+    parts = [raw["agent"]["qpos"], raw["agent"]["qvel"]]
+    if hasattr(sim.agent, "tcp"):
+        parts.append(sim.agent.tcp.pose.raw_pose)
+    return torch.cat([p.float() for p in parts], dim=-1)
+
+
 def _solution(task: str):
     from mani_skill.examples.motionplanning.panda import solutions  # imports mplib: only for collection
 
@@ -166,8 +209,8 @@ class ManiSkillEnv(PointCloudEnv):
             raise StampError(f"maniskill camera {obs_config.camera!r} is unknown; cameras: {', '.join(CAMERAS)} "
                              "(workspace: our per-task pose; base_camera: ManiSkill's own)")
         self.control_mode, self.sim_backend = control_mode, sim_backend
-        self.robot_uids = robot_uids or self._default_robot(task)
-        self.env_kwargs = self._env_kwargs()
+        self.robot_uids = robot_uids or self.default_robot(task)
+        self.env_kwargs = env_kwargs(task, obs_config, control_mode, sim_backend, self.robot_uids)
         try:
             self._env = gym.make(task, **self.env_kwargs)
         except Exception as e:  # ManiSkill raises assorted types for a bad control mode or robot
@@ -222,33 +265,12 @@ class ManiSkillEnv(PointCloudEnv):
         return default.default if default is not None and isinstance(default.default, str) else "panda"
 
     @classmethod
-    def _default_robot(cls, task: str) -> str:
+    def default_robot(cls, task: str) -> str:
         uid = cls.task_robot(task)
         return _ROBOT_SUBSTITUTES.get(uid, uid)
 
-    def _env_kwargs(self) -> dict[str, Any]:
-        o = self.obs_config
-        kwargs: dict[str, Any] = {"obs_mode": "pointcloud", "num_envs": 1, "sim_backend": self.sim_backend,
-                                  "control_mode": self.control_mode, "robot_uids": self.robot_uids,
-                                  "render_mode": "rgb_array"}
-        view = WORKSPACE_VIEWS.get(self.task, _NEAR)
-        camera = view.sensor_config(o.width, o.height) if o.camera == "workspace" else {"width": o.width, "height": o.height}
-        kwargs["sensor_configs"] = {"base_camera": camera}
-        return kwargs
-
     def _sort_segments(self) -> None:
-        """Segmentation ids of the background, the robot and the task's objects."""
-        robot, background, objects = [], [], []
-        hidden = {id(o) for o in getattr(self._sim, "_hidden_objects", [])}
-        for sid, obj in self._sim.segmentation_id_map.items():
-            if isinstance(obj, Link):
-                robot.append(sid)
-            elif isinstance(obj, Actor) and obj.name in BACKGROUND_ACTORS:
-                background.append(sid)
-            elif isinstance(obj, Actor) and id(obj) not in hidden:
-                objects.append(sid)
-        self.segments = {"robot": np.array(robot), "background": np.array(background), "objects": np.array(objects)}
-        self.segment_names = {sid: obj.name for sid, obj in self._sim.segmentation_id_map.items()}
+        self.segments, self.segment_names = segment_groups(self._sim)
 
     # ---- episodes -------------------------------------------------------
     def _reset(self, seed: int) -> dict[str, Any]:
@@ -333,31 +355,19 @@ class ManiSkillEnv(PointCloudEnv):
         pc = raw["pointcloud"]
         xyzw = pc["xyzw"][0].cpu().numpy()
         seg = pc["segmentation"][0, :, 0].cpu().numpy()
-        keep = xyzw[:, 3] > 0
-        if len(self.segments["background"]):
-            keep &= ~np.isin(seg, self.segments["background"])
-        else:  # a scene without the table builder's actors: drop the table top by height
-            keep &= xyzw[:, 2] > TABLE_TOP_Z + 1e-3
-        kept = np.flatnonzero(keep)
+        kept = np.flatnonzero(foreground(pc, self.segments["background"])[0].cpu().numpy())
         rgb = pc["rgb"][0].cpu().numpy()[kept] if self.obs_config.rgb else None
         cloud = make_cloud(xyzw[kept, :3], self.box, self.obs_config.num_points, rgb, outliers=self.obs_config.remove_outliers)
         self.last_point_segments = seg[kept[cloud.indices]]
         obs = {
             "point_cloud": cloud.points,
-            "agent_pos": self._agent_pos(raw),
+            "agent_pos": agent_state(raw, self._sim)[0].cpu().numpy(),
             "full_state": self._sim.get_state()[0].cpu().numpy().astype(np.float32),
             "num_padded": np.int32(cloud.num_padded),
         }
         if cloud.rgb is not None:
             obs["point_rgb"] = cloud.rgb
         return obs
-
-    def _agent_pos(self, raw: dict[str, Any]) -> np.ndarray:
-        """Proprioception: joint positions and velocities, and the TCP pose (forward kinematics of the joints)."""
-        parts = [raw["agent"]["qpos"][0], raw["agent"]["qvel"][0]]
-        if hasattr(self._sim.agent, "tcp"):
-            parts.append(self._sim.agent.tcp.pose.raw_pose[0])
-        return torch.cat([p.float().cpu() for p in parts]).numpy()
 
     def point_groups(self) -> dict[str, int]:
         """Points of the last cloud on the robot, on the task's objects, and elsewhere (by segmentation)."""

@@ -1,11 +1,11 @@
-"""Many environments in worker processes, behind gymnasium's vector API.
+"""One environment as a gymnasium env, and many of them in worker processes.
 
 `RolloutSpec` says which environment a policy was trained for (read from a
 checkpoint's dataset metadata); `make_vector_env` starts `num_envs` copies in
 spawned worker processes (gymnasium's `AsyncVectorEnv`), each building its own
-simulator and renderer. Autoreset is off: the evaluation runner resets each
-environment itself with the seed of the episode it hands it, so which worker
-runs an episode never changes the episode.
+simulator and renderer. Autoreset is off: the evaluation (through
+`envs.batched.WorkerPoolEnv`) resets each environment itself with the seed of
+the episode it hands it, so which worker runs an episode never changes the episode.
 """
 
 from __future__ import annotations
@@ -58,6 +58,8 @@ class PointCloudGymEnv(gym.Env):
     `max_steps`. Stepping an ended episode is a no-op that returns its last
     observation (a vector env steps every worker, also those with nothing left
     to run). With `record_rgb` set, `info["rgb"]` carries the camera image.
+    A `start_state` set before a reset (a simulator state, as `get_sim_state`
+    returns) is where that episode starts instead; the reset consumes it.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -73,6 +75,7 @@ class PointCloudGymEnv(gym.Env):
         self.action_space = gym.spaces.Box(self.env.action_low, self.env.action_high, (self.env.action_dim,), np.float32)
         self.render_mode = "rgb_array"
         self.record_rgb = False
+        self.start_state: np.ndarray | None = None
         self._t = 0
         self._ended = True
         self._last: dict[str, np.ndarray] = {}
@@ -94,7 +97,11 @@ class PointCloudGymEnv(gym.Env):
             raise ValueError("PointCloudGymEnv.reset needs the episode seed (it selects the task variation)")
         super().reset(seed=seed)
         self._t, self._ended = 0, False
-        return self._obs(self.env.reset(int(seed))), self._info(False)
+        obs = self.env.reset(int(seed))
+        if self.start_state is not None:
+            obs = self.env.reset_to(self.env.episode_record(), np.asarray(self.start_state))
+            self.start_state = None
+        return self._obs(obs), self._info(False)
 
     def step(self, action: np.ndarray):
         if self._ended:

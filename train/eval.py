@@ -4,9 +4,13 @@
 
 Suite, task, camera, crop box and episode length come from the checkpoint's
 dataset metadata. Environments run in worker processes (gymnasium
-AsyncVectorEnv, one simulator and renderer each); the policy acts for all of
-them in one batched call. An episode succeeds if info["success"] is ever true
-(it then ends); one --seed gives the same episodes whatever --num-envs is.
+AsyncVectorEnv, one simulator and renderer each), or, for ManiSkill on a CUDA
+machine, as one GPU-simulated ManiSkill env with --num-envs parallel scenes;
+the policy acts for all of them in one batched call. An episode succeeds if
+its success flag is ever true ("success_once"); MetaWorld episodes then end,
+ManiSkill episodes run to their step limit and also report "success_at_end".
+One --seed gives the same episodes whatever --num-envs is. A worker process
+that dies is restarted and its episodes rerun from their seeds.
 """
 
 from __future__ import annotations
@@ -23,7 +27,8 @@ from pathlib import Path  # noqa: E402
 from stamp_ms.atomic_files import write_json_atomic  # noqa: E402
 from stamp_ms.cli import positive_int, require_device, run_main  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
-from train.evaluation import RolloutEvaluator, format_table, rollout_spec  # noqa: E402
+from stamp_ms.rollout import EvaluationAborted  # noqa: E402
+from train.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit  # noqa: E402
 from train.trainer import policy_from_checkpoint  # noqa: E402
 
 
@@ -32,15 +37,19 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--ckpt", type=Path, required=True, help="latest.pt or best.pt written by train/run.py")
     p.add_argument("--episodes", type=positive_int, default=100)
-    p.add_argument("--num-envs", type=positive_int, default=8, help="environment worker processes (capped at --episodes)")
+    p.add_argument("--num-envs", type=positive_int, default=8, help="parallel environments (capped at --episodes)")
+    p.add_argument("--sim", choices=("auto", "workers", "gpu"), default="auto",
+                   help="workers: one process per env; gpu: ManiSkill's GPU simulation (needs CUDA); auto: gpu for ManiSkill with --device cuda")
     p.add_argument("--seed", type=int, default=0, help="selects the evaluation episodes (never the demos' variations)")
     p.add_argument("--video", type=Path, help="write MP4s (camera | point cloud) of the first --video-episodes episodes here")
     p.add_argument("--video-episodes", type=positive_int, default=1)
     p.add_argument("--json", type=Path, help="write the report here (success_rate, episodes, mean_episode_length, latency_ms, ...)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (policy inference)")
-    p.add_argument("--max-steps", type=positive_int, help="episode length (default: the dataset's)")
+    p.add_argument("--max-steps", type=positive_int,
+                   help="episode length (default: MetaWorld the dataset's budget; ManiSkill max(registered limit, 1.5 x mean demo length))")
     p.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA weights")
-    p.add_argument("--full-episodes", action="store_true", help="run every episode to its last step instead of ending at success")
+    p.add_argument("--full-episodes", action="store_true",
+                   help="run every episode to its last step instead of ending at success (always so for ManiSkill)")
     p.add_argument("--no-streaming", action="store_true", help="stamp: recompute the whole window every step (slower; same actions)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -55,15 +64,23 @@ def main() -> int:
     spec = rollout_spec(ck, str(args.ckpt), args.max_steps)
     num_envs = min(args.num_envs, args.episodes)
     record = range(args.video_episodes) if args.video else ()
-    with RolloutEvaluator(spec, num_envs, args.device) as ev:
-        result = ev.run(policy, args.episodes, args.seed, record=record, stop_on_success=not args.full_episodes,
-                        streaming=not args.no_streaming, progress=not args.quiet)
+    full = args.full_episodes or runs_to_limit(spec)
+    meta = {"checkpoint": str(args.ckpt), "weights": "raw" if args.no_ema else "ema", "suite": spec.suite, "task": spec.task,
+            "max_steps": spec.max_steps, "episode_end": "step limit" if full else "first success or step limit", "seed": args.seed,
+            "policy": policy.cfg.policy, "preset": policy.cfg.preset, "device": args.device,
+            "streaming": policy.is_stamp and not args.no_streaming, "command": " ".join([sys.executable, *sys.argv])}
+    with RolloutEvaluator(spec, num_envs, args.device, sim=args.sim) as ev:
+        try:
+            result = ev.run(policy, args.episodes, args.seed, record=record, stop_on_success=not full,
+                            streaming=not args.no_streaming, progress=not args.quiet)
+        except EvaluationAborted as e:
+            if args.json:  # keep what finished: the report says it is partial
+                write_json_atomic(args.json, {**e.partial.summary(), **meta, "complete": False, "error": str(e)})
+                raise StampError(f"{e}\nThe {len(e.partial.episodes)} finished episodes are in {args.json} (\"complete\": false).") from e
+            raise
         videos = ev.write_videos(result, args.video) if args.video else []
     summary = result.summary()
-    report = {**summary, "checkpoint": str(args.ckpt), "weights": "raw" if args.no_ema else "ema", "suite": spec.suite, "task": spec.task,
-              "max_steps": spec.max_steps, "seed": args.seed, "policy": policy.cfg.policy, "preset": policy.cfg.preset,
-              "device": args.device, "streaming": policy.is_stamp and not args.no_streaming, "videos": [str(v) for v in videos],
-              "command": " ".join([sys.executable, *sys.argv])}
+    report = {**summary, **meta, "complete": True, "videos": [str(v) for v in videos]}
     print(format_table(summary, f"{policy.cfg.policy}/{policy.cfg.preset} on {spec.suite}/{spec.task}, seed {args.seed}, "
                                 f"{'EMA' if not args.no_ema else 'raw'} weights of {args.ckpt}"))
     for v in videos:

@@ -1,34 +1,59 @@
 """Rollout evaluation of a policy in its own task: used by train/eval.py and by training's evaluation hook.
 
 The environment comes from the checkpoint's dataset metadata (suite, task,
-camera, crop box, points, episode length), so a policy is evaluated on exactly
-what it was trained on. Episode j of seed s starts from
-`episode_seed(s, j, EVAL_STREAM)`: never a variation the demos were collected
-from (those come from COLLECT_STREAM), and the same episodes however many
-environments run them.
+camera, crop box, points), so a policy is evaluated on exactly what it was
+trained on. Episode j of seed s starts from `episode_seed(s, j, EVAL_STREAM)`:
+never a variation the demos were collected from (those come from
+COLLECT_STREAM), and the same episodes however many environments run them.
+
+Episode length and end, per suite: MetaWorld episodes run the collection's
+step budget and end at their first success. ManiSkill episodes run to their
+step limit whatever happens (as ManiSkill's baselines evaluate, so that both
+`success_once` and `success_at_end` mean something), and the limit is the
+task's registered `max_episode_steps` raised to 1.5 x the demos' mean length
+(rounded up to 10): motion-planned PickCube demos run 50-86 steps against a
+registered 50, and ManiSkill's own diffusion-policy baseline evaluates them
+with 100.
 """
 
 from __future__ import annotations
 
 import dataclasses
-
+import math
 import os
 from pathlib import Path
 from typing import Any, Sequence
 
+from envs.batched import make_batched_env
 from envs.seeding import EVAL_STREAM, episode_seed
-from envs.vector_env import RolloutSpec, make_vector_env
+from envs.vector_env import RolloutSpec
 from stamp_ms.models.policy import Policy
 from stamp_ms.rollout import EvalResult, PolicyAgent, run_episodes
 from stamp_ms.rollout.video import compose_frame, write_video
 
+RUN_TO_LIMIT_SUITES = ("maniskill",)  # episodes ignore success and run to their step limit
+
+
+def default_max_steps(dataset: dict[str, Any], spec: RolloutSpec) -> int:
+    """The evaluation episode length a dataset implies (the rule in this module's docstring)."""
+    if spec.suite != "maniskill":
+        return spec.max_steps
+    registered = int((dataset.get("env_args") or {}).get("max_episode_steps") or spec.max_steps)
+    demos, steps = int(dataset.get("num_demos") or 0), int(dataset.get("total_steps") or 0)
+    if not demos or not steps:
+        return registered
+    return max(registered, int(math.ceil(1.5 * steps / demos / 10) * 10))
+
 
 def rollout_spec(checkpoint: dict[str, Any], source: str = "the checkpoint", max_steps: int | None = None) -> RolloutSpec:
-    """The environment a checkpoint's policy was trained for."""
-    spec = RolloutSpec.from_collect_config((checkpoint.get("dataset") or {}).get("config") or {}, source)
-    if max_steps is not None:
-        spec = dataclasses.replace(spec, max_steps=max_steps)
-    return spec
+    """The environment a checkpoint's policy was trained for; `max_steps` overrides the suite's default length."""
+    dataset = checkpoint.get("dataset") or {}
+    spec = RolloutSpec.from_collect_config(dataset.get("config") or {}, source)
+    return dataclasses.replace(spec, max_steps=max_steps or default_max_steps(dataset, spec))
+
+
+def runs_to_limit(spec: RolloutSpec) -> bool:
+    return spec.suite in RUN_TO_LIMIT_SUITES
 
 
 def eval_seeds(seed: int, episodes: int) -> list[int]:
@@ -36,17 +61,21 @@ def eval_seeds(seed: int, episodes: int) -> list[int]:
 
 
 class RolloutEvaluator:
-    """Evaluation episodes of one task in `num_envs` worker processes, kept alive between calls."""
+    """Evaluation episodes of one task in `num_envs` environments (worker processes, or ManiSkill's GPU
+    simulation with `sim="gpu"`/`"auto"` on CUDA), kept alive between calls."""
 
-    def __init__(self, spec: RolloutSpec, num_envs: int, device: str = "cpu") -> None:
+    def __init__(self, spec: RolloutSpec, num_envs: int, device: str = "cpu", sim: str = "auto") -> None:
         self.spec, self.num_envs, self.device = spec, num_envs, device
-        self.vec_env = make_vector_env(spec, num_envs)
+        self.env = make_batched_env(spec, num_envs, sim=sim, device=device)
 
-    def run(self, policy: Policy, episodes: int, seed: int = 0, record: Sequence[int] = (), stop_on_success: bool = True,
+    def run(self, policy: Policy, episodes: int, seed: int = 0, record: Sequence[int] = (), stop_on_success: bool | None = None,
             streaming: bool = True, keep_actions: bool = False, progress: bool = True, desc: str = "eval") -> EvalResult:
-        space = self.vec_env.single_action_space
-        agent = PolicyAgent(policy, self.num_envs, self.device, streaming=streaming, action_low=space.low, action_high=space.high)
-        return run_episodes(self.vec_env, agent, eval_seeds(seed, episodes), stop_on_success=stop_on_success,
+        """`stop_on_success`: end an episode at its first success (default: the suite's rule, see the module docstring)."""
+        if stop_on_success is None:
+            stop_on_success = not runs_to_limit(self.spec)
+        agent = PolicyAgent(policy, self.num_envs, self.device, streaming=streaming, action_low=self.env.action_low,
+                            action_high=self.env.action_high, max_steps=self.spec.max_steps)
+        return run_episodes(self.env, agent, eval_seeds(seed, episodes), stop_on_success=stop_on_success,
                             record=record, keep_actions=keep_actions, progress=progress, desc=desc)
 
     def write_videos(self, result: EvalResult, out_dir: str | os.PathLike, fps: int = 20) -> list[Path]:
@@ -61,7 +90,7 @@ class RolloutEvaluator:
         return paths
 
     def close(self) -> None:
-        self.vec_env.close()
+        self.env.close()
 
     def __enter__(self) -> "RolloutEvaluator":
         return self
@@ -73,10 +102,13 @@ class RolloutEvaluator:
 def format_table(summary: dict[str, Any], title: str) -> str:
     lat = summary["latency_ms"]
     rows = [("success rate", f"{summary['success_rate']:.3f} ({summary['successes']}/{summary['episodes']} episodes)"),
-            ("mean episode length", f"{summary['mean_episode_length']:.1f} steps"),
+            ("success at the last step", f"{summary['success_at_end']:.3f}"),
+            ("mean episode length", f"{summary['mean_episode_length']:.1f} steps, mean return {summary['mean_return']:.2f}"),
             ("policy call (plans a chunk)", f"median {lat['median']:.2f} ms, p90 {lat['p90']:.2f} ms, "
                                             f"{lat['calls']} calls, {lat['mean_batch']:.2f} envs per call"),
             ("frame-only call (no new chunk)", f"median {lat['observe_only_median']:.2f} ms"),
             ("throughput", f"{summary['env_steps_per_s']:.1f} env steps/s with {summary['num_envs']} envs, {summary['wall_s']:.1f} s")]
+    if summary.get("worker_restarts"):
+        rows.append(("lost workers", f"{summary['worker_restarts']} restarted; their episodes ran again from their seeds"))
     width = max(len(k) for k, _ in rows)
     return "\n".join([title] + [f"  {k:<{width}}  {v}" for k, v in rows])

@@ -1,12 +1,14 @@
-"""Run a fixed list of episodes over a vector env with any number of workers.
+"""Run a fixed list of episodes over a batched env (`envs.batched`) with any number of environments.
 
 Episode j always starts from `seeds[j]` and draws its policy noise from that
 seed, whichever environment runs it, so the results of one seed list do not
-depend on `num_envs`. Free environments take the next episode; an episode ends
-at its first success (or runs to its last step with `stop_on_success=False`)
-or when the env truncates it. The vector env follows gymnasium's API with
-autoreset disabled (reset with `options={"reset_mask": ...}`): AsyncVectorEnv
-workers here, ManiSkill's GPU-batched env alike.
+depend on `num_envs`. Free environments take the next episode (all together
+in waves where the env cannot reset a subset); an episode ends at its first
+success with `stop_on_success` (MetaWorld's rule), else at its step limit
+(ManiSkill's: `success_at_end` then means something). A lost worker is
+restarted and the episodes it was running are rerun from their seeds; after
+`max_restarts` losses of one episode the evaluation stops with
+`EvaluationAborted`, which carries every finished episode.
 """
 
 from __future__ import annotations
@@ -17,8 +19,11 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
+from envs.batched import BatchedEnv, EpisodeStart, WorkerLost
+from stamp_ms.errors import StampError
 from stamp_ms.rollout.agent import PolicyAgent
 
 
@@ -26,10 +31,12 @@ from stamp_ms.rollout.agent import PolicyAgent
 class EpisodeResult:
     index: int
     seed: int
-    success: bool = False
+    success: bool = False  # success at any step ("success_once")
+    success_at_end: bool = False  # the success flag after the last step
     length: int = 0  # environment steps taken
-    success_step: int | None = None  # first step whose info["success"] was true
+    success_step: int | None = None  # first step whose success flag was true
     episode_return: float = 0.0
+    attempts: int = 1  # 2+ when a lost worker made it run again
     actions: list[np.ndarray] = field(default_factory=list, repr=False)
 
 
@@ -51,93 +58,159 @@ class EvalResult:
     num_envs: int
     wall_s: float
     recordings: dict[int, Recording] = field(default_factory=dict)
+    restarts: int = 0  # worker losses survived
+    backend: str = ""
 
     @property
     def success_rate(self) -> float:
-        return float(np.mean([e.success for e in self.episodes]))
+        return float(np.mean([e.success for e in self.episodes])) if self.episodes else 0.0
 
     def summary(self) -> dict[str, Any]:
-        """The JSON report: success rate, episode lengths, per-call latency, per-episode rows."""
+        """The JSON report: success rates, episode lengths and returns, per-call latency, per-episode rows."""
         plan = np.asarray(self.plan_ms) if self.plan_ms else np.zeros(1)
         obs = np.asarray(self.observe_ms) if self.observe_ms else np.zeros(1)
-        steps = sum(e.length for e in self.episodes)
+        eps = self.episodes
+        steps = sum(e.length for e in eps)
+        mean = (lambda xs: float(np.mean(xs)) if eps else 0.0)
         return {
             "success_rate": self.success_rate,
-            "episodes": len(self.episodes),
-            "successes": int(sum(e.success for e in self.episodes)),
-            "mean_episode_length": float(np.mean([e.length for e in self.episodes])),
+            "success_once": self.success_rate,
+            "success_at_end": mean([e.success_at_end for e in eps]),
+            "episodes": len(eps),
+            "successes": int(sum(e.success for e in eps)),
+            "mean_episode_length": mean([e.length for e in eps]),
+            "mean_return": mean([e.episode_return for e in eps]),
             "latency_ms": {"median": float(np.median(plan)), "p90": float(np.percentile(plan, 90)), "mean": float(plan.mean()),
                            "calls": len(self.plan_ms), "mean_batch": float(np.mean(self.plan_batch)) if self.plan_batch else 0.0,
                            "observe_only_median": float(np.median(obs)),
                            "note": "wall time of one batched policy call that plans a chunk, all envs that need one together"},
             "num_envs": self.num_envs,
+            "backend": self.backend,
+            "worker_restarts": self.restarts,
             "env_steps": steps,
             "wall_s": self.wall_s,
             "env_steps_per_s": steps / self.wall_s if self.wall_s else 0.0,
-            "per_episode": [{k: v for k, v in asdict(e).items() if k != "actions"} for e in self.episodes],
+            "per_episode": [{k: v for k, v in asdict(e).items() if k != "actions"} for e in eps],
         }
 
 
-def run_episodes(vec_env: Any, agent: PolicyAgent, seeds: Sequence[int], stop_on_success: bool = True,
-                 record: Sequence[int] = (), keep_actions: bool = False, progress: bool = True, desc: str = "eval") -> EvalResult:
+class EvaluationAborted(StampError):
+    """Evaluation stopped before every episode ran; `partial` holds the finished ones."""
+
+    def __init__(self, message: str, partial: EvalResult) -> None:
+        super().__init__(message)
+        self.partial = partial
+
+
+def run_episodes(env: BatchedEnv, agent: PolicyAgent, seeds: Sequence[int], stop_on_success: bool = True,
+                 record: Sequence[int] = (), keep_actions: bool = False, progress: bool = True, desc: str = "eval",
+                 max_restarts: int = 2) -> EvalResult:
     """Run episode j from seeds[j] for every j; `record` lists the episodes whose frames to keep for videos."""
-    n = vec_env.num_envs
+    n = env.num_envs
     if agent.num_envs != n:
-        raise ValueError(f"agent serves {agent.num_envs} envs, the vector env has {n}")
+        raise ValueError(f"agent serves {agent.num_envs} envs, the batched env has {n}")
     todo = deque(range(len(seeds)))
     results = [EpisodeResult(j, int(seeds[j])) for j in range(len(seeds))]
     recordings = {j: Recording() for j in record if 0 <= j < len(seeds)}
-    slot = np.full(n, -1)  # episode each env runs (-1: none left)
+    finished: list[int] = []
+    slot = np.full(n, -1)  # episode each env runs (-1: none)
+    # per-env running totals of the episode in that slot, written into its result when it ends
+    length, ret = np.zeros(n, np.int64), np.zeros(n, np.float64)
+    once, first_step = np.zeros(n, bool), np.zeros(n, np.int64)
+    actions_kept: list[list[np.ndarray]] = [[] for _ in range(n)]
     bar = tqdm(total=len(seeds), desc=desc, disable=not progress, dynamic_ncols=True)
     t0 = time.perf_counter()
-    successes = finished = 0
 
-    def keep(env: int, obs: dict[str, np.ndarray], info: dict[str, Any]) -> None:
-        rec = recordings.get(int(slot[env]))
-        if rec is not None:
-            rec.rgb.append(info["rgb"][env])
-            rec.clouds.append(obs["point_cloud"][env].copy())
-            rec.success.append(results[slot[env]].success)
+    def partial() -> EvalResult:
+        done = [results[j] for j in sorted(finished)]
+        return EvalResult(done, agent.plan_ms, agent.plan_batch, agent.observe_ms, n, time.perf_counter() - t0,
+                          {j: r for j, r in recordings.items() if j in finished}, getattr(env, "restarts", 0), env.description)
 
-    def start(envs: list[int], obs: dict[str, np.ndarray] | None) -> dict[str, np.ndarray]:
+    def keep(envs: np.ndarray, obs: dict[str, torch.Tensor]) -> None:
+        rec_envs = [int(e) for e in envs if int(slot[e]) in recordings]
+        if not rec_envs:
+            return
+        for e, rgb in zip(rec_envs, env.render_rgb(rec_envs)):
+            rec = recordings[int(slot[e])]
+            rec.rgb.append(rgb)
+            rec.clouds.append(obs["point_cloud"][e].cpu().numpy().copy())
+            rec.success.append(bool(once[e]))
+
+    def start(envs: list[int], obs: dict[str, torch.Tensor] | None) -> dict[str, torch.Tensor] | None:
         for e in envs:
             slot[e] = todo.popleft() if todo else -1
         envs = [e for e in envs if slot[e] >= 0]
         if not envs:
             return obs
-        mask = np.zeros(n, dtype=bool)
-        mask[envs] = True
-        vec_env.set_attr("record_rgb", [bool(slot[e] in recordings) for e in range(n)])
-        env_seeds = [int(seeds[slot[e]]) if mask[e] else None for e in range(n)]
-        new_obs, info = vec_env.reset(seed=env_seeds, options={"reset_mask": mask})
+        starts = [EpisodeStart(int(slot[e]), int(seeds[slot[e]])) for e in envs]
+        new_obs = env.reset(envs, starts, record=[int(slot[e]) in recordings for e in envs])
+        length[envs], ret[envs], once[envs], first_step[envs] = 0, 0.0, False, 0
         for e in envs:
-            agent.start(e, int(seeds[slot[e]]))
-            keep(e, new_obs, info)
+            actions_kept[e] = []
+        agent.start(envs, [int(seeds[slot[e]]) for e in envs])
+        keep(np.asarray(envs), new_obs)
         return new_obs
 
-    obs = start(list(range(n)), None)
-    while (slot >= 0).any():
-        active = np.flatnonzero(slot >= 0)
-        actions = np.zeros((n, *vec_env.single_action_space.shape), dtype=np.float32)
-        actions[active] = agent.act(obs, active)
-        obs, reward, terminated, truncated, info = vec_env.step(actions)
-        done = []
-        for e in active:
+    def requeue_in_flight(error: WorkerLost) -> None:
+        """Queue the interrupted episodes first, to run again from their seeds, and restart the workers."""
+        lost = [int(j) for j in slot if j >= 0]
+        for j in lost:
+            results[j].attempts += 1
+            if results[j].attempts > max_restarts + 1:
+                bar.close()
+                raise EvaluationAborted(f"{error}; episode {j} (seed {results[j].seed}) was interrupted {results[j].attempts - 1} "
+                                        f"times, so the evaluation stops after {len(finished)} of {len(seeds)} episodes "
+                                        "(the finished ones are kept). A worker that keeps dying usually ran out of memory: "
+                                        "try fewer --num-envs.", partial()) from error
+            if j in recordings:
+                recordings[j] = Recording()
+        todo.extendleft(reversed(lost))
+        slot[:] = -1
+        env.restart()
+
+    obs: dict[str, torch.Tensor] | None = None
+    to_start: list[int] = list(range(n))
+    while True:
+        try:
+            if to_start:
+                obs, to_start = start(to_start, obs), []
+            if not (slot >= 0).any():
+                if not todo:
+                    break
+                to_start = list(range(n))  # a wave ended (an env that cannot reset a subset restarts all together)
+                continue
+            active = np.flatnonzero(slot >= 0)
+            acts = agent.act(obs, active).to(env.device)
+            actions = torch.zeros((n, acts.shape[-1]), dtype=acts.dtype, device=env.device)
+            actions[torch.as_tensor(active, device=env.device)] = acts
+            out = env.step(actions)
+        except WorkerLost as e:
+            requeue_in_flight(e)
+            obs, to_start = None, list(range(n))
+            continue
+        obs = out.obs
+        reward, success, limit = (x.cpu().numpy() for x in (out.reward, out.success, out.done))
+        length[active] += 1
+        ret[active] += reward[active]
+        newly = active[success[active] & ~once[active]]
+        once[newly], first_step[newly] = True, length[newly]
+        if keep_actions:
+            for k, e in enumerate(active):
+                actions_kept[e].append(acts[k].cpu().numpy().copy())
+        keep(active, obs)
+        ended = active[(once[active] & stop_on_success) | limit[active]]
+        for e in ended:
             r = results[slot[e]]
-            r.length += 1
-            r.episode_return += float(reward[e])
-            if keep_actions:
-                r.actions.append(actions[e].copy())
-            if bool(info["success"][e]) and not r.success:
-                r.success, r.success_step = True, r.length
-            keep(e, obs, info)
-            if (r.success and stop_on_success) or terminated[e] or truncated[e]:
-                done.append(int(e))
-                finished += 1
-                successes += r.success
-        if done:
-            bar.update(len(done))
-            bar.set_postfix(success=f"{successes / finished:.2f}")
-            obs = start(done, obs)
+            r.success, r.success_at_end, r.length, r.episode_return = bool(once[e]), bool(success[e]), int(length[e]), float(ret[e])
+            r.success_step = int(first_step[e]) if once[e] else None
+            r.actions = actions_kept[e]
+            finished.append(int(slot[e]))
+        if len(ended):
+            bar.update(len(ended))
+            bar.set_postfix(success=f"{np.mean([results[j].success for j in finished]):.2f}")
+            if env.partial_reset:
+                to_start = [int(e) for e in ended]
+            else:
+                slot[ended] = -1
     bar.close()
-    return EvalResult(results, agent.plan_ms, agent.plan_batch, agent.observe_ms, n, time.perf_counter() - t0, recordings)
+    return partial()

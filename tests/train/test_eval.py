@@ -1,8 +1,11 @@
 """train/eval.py and the rollout evaluator on real MetaWorld: report schema, seeds vs --num-envs, errors."""
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import imageio.v2 as imageio
 import numpy as np
@@ -10,6 +13,8 @@ import pytest
 import torch
 
 from stamp_ms.models import make_config
+from envs.batched import WorkerPoolEnv
+from stamp_ms.rollout import EvaluationAborted, PolicyAgent, run_episodes
 from tests.conftest import REPO
 from train.evaluation import RolloutEvaluator, eval_seeds, rollout_spec
 from train.trainer import TrainConfig, Trainer, load_checkpoint, policy_from_checkpoint
@@ -33,7 +38,8 @@ def test_eval_cli_reports_and_records(checkpoint, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "success rate" in r.stdout and "mean episode length" in r.stdout
     rep = json.loads((tmp_path / "eval.json").read_text())
-    assert {"success_rate", "episodes", "mean_episode_length", "latency_ms"} <= set(rep)
+    assert {"success_rate", "success_once", "success_at_end", "mean_return", "episodes", "mean_episode_length", "latency_ms"} <= set(rep)
+    assert rep["complete"] is True and rep["worker_restarts"] == 0 and rep["episode_end"] == "first success or step limit"
     assert 0.0 <= rep["success_rate"] <= 1.0 and rep["episodes"] == 3 and len(rep["per_episode"]) == 3
     assert rep["suite"] == "metaworld" and rep["task"] == "reach-v3" and rep["seed"] == 4
     assert [e["seed"] for e in rep["per_episode"]] == eval_seeds(4, 3)
@@ -92,3 +98,54 @@ def test_corrupt_or_foreign_checkpoints_are_refused_clearly(checkpoint, tmp_path
     if not torch.cuda.is_available():
         r = run_eval("--ckpt", checkpoint, "--device", "cuda")
         assert r.returncode == 2 and "no CUDA device is visible" in r.stderr
+
+
+class KillingPool(WorkerPoolEnv):
+    """Real worker processes; `kill -9` of worker 1 right before the steps listed in `kill_at` (counted over the run)."""
+
+    def __init__(self, spec, num_envs, kill_at):
+        super().__init__(spec, num_envs)
+        self.kill_at, self.calls = set(kill_at), 0
+
+    def step(self, actions):
+        self.calls += 1
+        if self.calls in self.kill_at or (self.kill_at == {"always"} and self.calls > 4):
+            os.kill(self.worker_pids()[-1], signal.SIGKILL)
+            time.sleep(0.3)
+        return super().step(actions)
+
+
+def test_a_worker_killed_mid_evaluation_is_restarted_and_its_episode_rerun(checkpoint):
+    policy, ck = policy_from_checkpoint(checkpoint)
+    spec = rollout_spec(ck, max_steps=6)
+    seeds = eval_seeds(0, 3)
+    runs = {}
+    for name, kill_at in (("clean", ()), ("killed", (3, 9))):
+        env = KillingPool(spec, 2, kill_at)
+        try:
+            agent = PolicyAgent(policy, 2, action_low=env.action_low, action_high=env.action_high, max_steps=6)
+            runs[name] = run_episodes(env, agent, seeds, stop_on_success=False, keep_actions=True, progress=False)
+        finally:
+            env.close()
+    clean, killed = runs["clean"], runs["killed"]
+    assert killed.restarts == 2 and clean.restarts == 0 and killed.summary()["worker_restarts"] == 2
+    assert [e.index for e in killed.episodes] == [0, 1, 2] and all(e.length == 6 for e in killed.episodes)
+    assert max(e.attempts for e in killed.episodes) >= 2
+    for a, b in zip(clean.episodes, killed.episodes):  # a rerun episode is the same episode
+        assert (a.seed, a.success, a.length) == (b.seed, b.success, b.length)
+        assert np.abs(np.stack(a.actions) - np.stack(b.actions)).max() < 1e-5
+
+
+def test_a_worker_that_keeps_dying_stops_the_evaluation_keeping_finished_episodes(checkpoint):
+    policy, ck = policy_from_checkpoint(checkpoint)
+    spec = rollout_spec(ck, max_steps=4)
+    env = KillingPool(spec, 1, {"always"})  # episode 0 runs steps 1-4, then every step kills the worker
+    try:
+        agent = PolicyAgent(policy, 1, action_low=env.action_low, action_high=env.action_high, max_steps=4)
+        with pytest.raises(EvaluationAborted, match=r"episode 1 \(seed \d+\) was interrupted 2 times.*after 1 of 3") as err:
+            run_episodes(env, agent, eval_seeds(0, 3), stop_on_success=False, progress=False, max_restarts=1)
+    finally:
+        env.close()
+    partial = err.value.partial
+    assert [e.index for e in partial.episodes] == [0] and partial.episodes[0].length == 4
+    assert partial.summary()["episodes"] == 1

@@ -24,13 +24,15 @@ def maniskill_checkpoint(maniskill_dataset, tmp_path_factory):
 
 def test_eval_runs_maniskill_in_workers_with_joint_targets(maniskill_checkpoint, maniskill_dataset, tmp_path):
     r = subprocess.run([sys.executable, "train/eval.py", "--ckpt", str(maniskill_checkpoint), "--episodes", "2", "--num-envs", "2",
-                        "--max-steps", "8", "--full-episodes", "--json", str(tmp_path / "eval.json"),
+                        "--max-steps", "8", "--json", str(tmp_path / "eval.json"),
                         "--video", str(tmp_path / "videos"), "--quiet"],
                        cwd=REPO, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     rep = json.loads((tmp_path / "eval.json").read_text())
     assert rep["suite"] == "maniskill" and rep["task"] == "PickCube-v1" and rep["episodes"] == 2
-    assert all(e["length"] == 8 for e in rep["per_episode"])
+    assert all(e["length"] == 8 for e in rep["per_episode"])  # ManiSkill episodes run to their limit
+    assert rep["episode_end"] == "step limit" and rep["complete"] is True
+    assert 0 <= rep["success_once"] <= 1 and 0 <= rep["success_at_end"] <= rep["success_once"] and "mean_return" in rep
     assert len(list((tmp_path / "videos").glob("*.mp4"))) == 1
 
 
@@ -41,3 +43,27 @@ def test_actions_are_joint_targets_not_clipped_to_unit_range(maniskill_checkpoin
     acts = np.stack(res.episodes[0].actions)
     # PickCube's demos hold joint 4 near -2 rad (its range is [-3.07, -0.07]); a [-1, 1] clip would pin it at -1
     assert acts.shape == (4, 8) and acts[:, 3].min() < -1.2, acts[:, 3]
+
+
+def test_one_seed_gives_the_same_maniskill_episodes_for_one_and_two_workers(maniskill_checkpoint):
+    policy, ck = policy_from_checkpoint(maniskill_checkpoint)
+    runs = {}
+    for n in (1, 2):
+        with RolloutEvaluator(rollout_spec(ck, max_steps=3), num_envs=n) as ev:
+            runs[n] = ev.run(policy, 2, seed=1, keep_actions=True, progress=False)
+    for a, b in zip(runs[1].episodes, runs[2].episodes):
+        assert (a.seed, a.length, a.success) == (b.seed, b.length, b.success) and a.length == 3
+        assert np.abs(np.stack(a.actions) - np.stack(b.actions)).max() < 1e-4
+        assert abs(a.episode_return - b.episode_return) < 1e-4
+
+
+def test_the_default_maniskill_episode_length_follows_the_demos():
+    from envs.registry import suite_class
+    from envs.vector_env import RolloutSpec
+    from train.evaluation import default_max_steps
+
+    spec = RolloutSpec("maniskill", "PickCube-v1", suite_class("maniskill").default_obs_config(), max_steps=400)
+    dataset = {"env_args": {"max_episode_steps": 50}, "num_demos": 10, "total_steps": 700}
+    assert default_max_steps(dataset, spec) == 110  # 1.5 x 70 = 105, rounded up to 110 (above the registered 50)
+    assert default_max_steps({**dataset, "total_steps": 200}, spec) == 50  # short demos: the registered limit
+    assert default_max_steps({"env_args": {"max_episode_steps": 50}}, spec) == 50

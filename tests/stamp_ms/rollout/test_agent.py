@@ -36,11 +36,12 @@ def test_chunks_use_the_training_windows_padding(streaming):
     agent = PolicyAgent(p, num_envs=1, streaming=streaming)
     agent.start(0, noise_key=99)
     obs = frames(10, 1)
-    executed = np.stack([agent.act(o, [0])[0] for o in obs])
-    assert len(agent.plan_ms) == 3 and len(agent.observe_ms) == 7  # chunks of n_act = 4 at t = 0, 4, 8
+    executed = torch.stack([agent.act(o, [0])[0] for o in obs]).numpy()
+    plan_steps = range(0, 10, cfg.n_action_steps)  # a chunk of n_act actions at t = 0, n_act, 2 n_act, ...
+    assert len(agent.plan_ms) == len(plan_steps) and len(agent.observe_ms) == 10 - len(plan_steps)
     pc = np.stack([o["point_cloud"][0] for o in obs])
     pos = np.stack([o["agent_pos"][0] for o in obs])
-    for k, t in enumerate((0, 4, 8)):
+    for k, t in enumerate(plan_steps):
         w = window_indices(t, 100, wcfg)  # exactly what a training window at step t holds
         window = {"point_cloud": pc[w["frames"]][None], "agent_pos": pos[w["frames"]][None], "timesteps": w["frames"][None],
                   "past_actions": np.where(w["past_valid"][:, None], executed[w["past"]], 0)[None].astype(np.float32),
@@ -58,11 +59,13 @@ def test_window_history_repeats_the_first_frame_with_time_zero():
     agent.start(1, 2)
     o0, o1 = frames(2, 2)
     agent.act(o0, [0, 1])
-    np.testing.assert_array_equal(agent.window["point_cloud"][1], np.stack([o0["point_cloud"][1]] * 2))
-    np.testing.assert_array_equal(agent.window["timesteps"], [[0, 0], [0, 0]])
+    window = {k: v.numpy() for k, v in agent.window.items()}
+    np.testing.assert_array_equal(window["point_cloud"][1], np.stack([o0["point_cloud"][1]] * 2))
+    np.testing.assert_array_equal(window["timesteps"], [[0, 0], [0, 0]])
     agent.act(o1, [0, 1])
-    np.testing.assert_array_equal(agent.window["point_cloud"][0], np.stack([o0["point_cloud"][0], o1["point_cloud"][0]]))
-    np.testing.assert_array_equal(agent.window["timesteps"], [[0, 1], [0, 1]])
+    window = {k: v.numpy() for k, v in agent.window.items()}
+    np.testing.assert_array_equal(window["point_cloud"][0], np.stack([o0["point_cloud"][0], o1["point_cloud"][0]]))
+    np.testing.assert_array_equal(window["timesteps"], [[0, 1], [0, 1]])
 
 
 @pytest.mark.parametrize("name,streaming", [("stamp", True), ("stamp", False), ("dp3", False)])
@@ -96,5 +99,19 @@ def test_streaming_agent_equals_the_full_window_agent():
     for k, o in enumerate(frames(20, 2, seed=3)):
         if k == 11:
             stream.start(0, 7), full.start(0, 7)
-        worst = max(worst, float(np.abs(stream.act(o, [0, 1]) - full.act(o, [0, 1])).max()))
+        worst = max(worst, float((stream.act(o, [0, 1]) - full.act(o, [0, 1])).abs().max()))
     assert worst < 1e-5, worst
+
+
+def test_tensor_observations_give_the_numpy_results_and_noise_is_drawn_at_the_start():
+    """A GPU simulator hands tensors: the same frames as tensors give the same actions as numpy frames, and an
+    episode longer than `max_steps` draws its later chunks' noise on demand, equal to what it would have drawn."""
+    p = policy()
+    short, ref = PolicyAgent(p, 1, max_steps=3), PolicyAgent(p, 1, max_steps=100)
+    short.start(0, 4), ref.start(0, 4)
+    assert short.noise.shape[1] < ref.noise.shape[1]
+    torch.testing.assert_close(short.noise[0, 0], chunk_noise(4, 0, p.cfg.action_horizon, p.cfg.action_dim))
+    for o in frames(12, 1, seed=5):
+        got = short.act({k: torch.as_tensor(v) for k, v in o.items()}, [0])
+        assert torch.is_tensor(got) and got.shape == (1, p.cfg.action_dim)
+        torch.testing.assert_close(got, ref.act(o, [0]), atol=1e-6, rtol=0)

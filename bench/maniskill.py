@@ -1,0 +1,139 @@
+"""ManiSkill rollout throughput: env-steps/s vs the number of envs, for simulation alone, with clouds, with the policy.
+
+  python bench/maniskill.py [--task PickCube-v1] [--envs 1 2] [--steps 60] [--device cpu|cuda] [--gpu-envs 256] [--json out.json]
+
+One run measures, for each E in --envs, E worker processes on physx_cpu (what a CPU machine
+evaluates with):
+  sim      ManiSkill's own env in obs_mode="state": physics and control only, no rendering;
+  clouds   our batched env: render, filter, crop and farthest-point sampling per step;
+  policy   the same with a tiny untrained STAMP acting for all envs (one batched call per step).
+With --device cuda it adds one ManiSkill env of --gpu-envs scenes on physx_cuda
+(envs/maniskill_batched.py, torch sampling on the GPU) for the same three rows. Steps are
+counted per env (E envs stepped once = E env-steps). A benchmark, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode
+
+from envs.batched import BatchedEnv, EpisodeStart, WorkerPoolEnv
+from envs.registry import suite_class
+from envs.vector_env import RolloutSpec
+from stamp_ms.models import make_config, make_policy
+from stamp_ms.rollout import PolicyAgent
+
+
+def _state_env(task: str, sim_backend: str, num_envs: int = 1) -> gym.Env:
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+    return gym.make(task, obs_mode="state", num_envs=num_envs, sim_backend=sim_backend, control_mode="pd_joint_pos")
+
+
+def sim_alone_workers(task: str, num_envs: int, steps: int) -> float:
+    vec = AsyncVectorEnv([lambda: _state_env(task, "physx_cpu") for _ in range(num_envs)], context="spawn",
+                         autoreset_mode=AutoresetMode.DISABLED)
+    try:
+        vec.reset(seed=list(range(num_envs)))
+        act = np.zeros((num_envs, *vec.single_action_space.shape[-1:]), np.float32)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            vec.step(act)
+        return num_envs * steps / (time.perf_counter() - t0)
+    finally:
+        vec.close()
+
+
+def sim_alone_gpu(task: str, num_envs: int, steps: int) -> float:
+    env = _state_env(task, "physx_cuda", num_envs)
+    try:
+        env.reset(seed=0)
+        act = torch.zeros(num_envs, env.unwrapped.single_action_space.shape[-1], device=env.unwrapped.device)
+        env.step(act)
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            env.step(act)
+        torch.cuda.synchronize()
+        return num_envs * steps / (time.perf_counter() - t0)
+    finally:
+        env.close()
+
+
+def batched_rates(env: BatchedEnv, steps: int, device: str) -> tuple[float, float]:
+    """(clouds only, clouds + policy) env-steps/s on an already built batched env."""
+    E = env.num_envs
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+    rates = []
+    for with_policy in (False, True):
+        obs = env.reset(list(range(E)), [EpisodeStart(j, j) for j in range(E)])
+        agent = None
+        if with_policy:
+            cfg = make_config("stamp", "tiny", num_points=obs["point_cloud"].shape[1], state_dim=obs["agent_pos"].shape[1],
+                              action_dim=env.action_low.shape[0])
+            agent = PolicyAgent(make_policy(cfg), E, device, action_low=env.action_low, action_high=env.action_high, max_steps=steps)
+            agent.start(list(range(E)), list(range(E)))
+        ids = np.arange(E)
+        zero = torch.zeros(E, env.action_low.shape[0], device=env.device)
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            act = agent.act(obs, ids).to(env.device) if agent is not None else zero
+            obs = env.step(act).obs
+        sync()
+        rates.append(E * steps / (time.perf_counter() - t0))
+    return rates[0], rates[1]
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="PickCube-v1")
+    p.add_argument("--envs", type=int, nargs="+", default=[1, 2], help="worker counts to measure")
+    p.add_argument("--steps", type=int, default=60, help="steps per measurement (per env)")
+    p.add_argument("--device", default="cpu", help="cuda adds the GPU-simulation rows")
+    p.add_argument("--gpu-envs", type=int, default=256)
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    obs_cfg = suite_class("maniskill").default_obs_config(args.task)
+    spec = RolloutSpec("maniskill", args.task, obs_cfg, max_steps=10 * args.steps)
+    rows = []
+    for E in args.envs:
+        sim = sim_alone_workers(args.task, E, args.steps)
+        env = WorkerPoolEnv(spec, E)
+        try:
+            clouds, policy = batched_rates(env, args.steps, "cpu")
+        finally:
+            env.close()
+        rows.append({"backend": "physx_cpu workers", "envs": E, "sim": sim, "clouds": clouds, "policy": policy})
+        print(f"  {rows[-1]}", file=sys.stderr)
+    if torch.device(args.device).type == "cuda":
+        from envs.maniskill_batched import ManiSkillBatchedEnv
+
+        E = args.gpu_envs
+        sim = sim_alone_gpu(args.task, E, args.steps)
+        env = ManiSkillBatchedEnv(spec, E, device=args.device)
+        try:
+            clouds, policy = batched_rates(env, args.steps, args.device)
+        finally:
+            env.close()
+        rows.append({"backend": "physx_cuda, one process", "envs": E, "sim": sim, "clouds": clouds, "policy": policy})
+    print(f"ManiSkill {args.task}, {obs_cfg.num_points} points, {args.steps} steps per measurement: env-steps/s")
+    print(f"| backend | envs | sim alone | with clouds | with clouds + STAMP (tiny) |\n| --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['backend']} | {r['envs']} | {r['sim']:.1f} | {r['clouds']:.1f} | {r['policy']:.1f} |")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"task": args.task, "steps": args.steps, "num_points": obs_cfg.num_points, "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
