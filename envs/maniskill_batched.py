@@ -39,6 +39,10 @@ class ManiSkillBatchedEnv(BatchedEnv):
             raise StampError("ManiSkill's CPU simulation holds one env per process: use --sim workers, or a CUDA device for the GPU simulation")
         robot = opts["robot_uids"] or ManiSkillEnv.default_robot(spec.task)
         self.spec, self.num_envs = spec, num_envs
+        # initial states: a state-only single env on the CPU, reset by seed as in collection; built before the
+        # GPU env, which switches SAPIEN's PhysX to GPU mode process-wide (this pairing awaits a GPU machine's check)
+        self._seeder = gym.make(spec.task, obs_mode="state", num_envs=1, sim_backend="physx_cpu",
+                                control_mode=opts["control_mode"], robot_uids=robot)
         self.wrapper = PointCloudWrapper(gym.make(spec.task, **env_kwargs(spec.task, spec.obs, opts["control_mode"], backend, robot, num_envs)),
                                          spec.obs.num_points, CropBox(spec.obs.crop_low, spec.obs.crop_high))
         self.vec = ManiSkillVectorEnv(self.wrapper, auto_reset=False, ignore_terminations=True, record_metrics=False)
@@ -49,9 +53,6 @@ class ManiSkillBatchedEnv(BatchedEnv):
         self.action_high = torch.as_tensor(space.high, dtype=torch.float32, device=self.device)
         self.partial_reset = sim.reconfiguration_freq == 0
         self.description = f"ManiSkill {backend}, {num_envs} scenes in one process" + ("" if self.partial_reset else ", in waves")
-        # initial states: a state-only single env on the CPU, reset by seed as in collection
-        self._seeder = gym.make(spec.task, obs_mode="state", num_envs=1, sim_backend="physx_cpu",
-                                control_mode=opts["control_mode"], robot_uids=robot)
         self._t = torch.zeros(num_envs, dtype=torch.long, device=self.device)
 
     def initial_state(self, seed: int) -> np.ndarray:
