@@ -15,6 +15,7 @@ counted per env (E envs stepped once = E env-steps). A benchmark, not a test.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -33,7 +34,7 @@ from stamp_ms.rollout import PolicyAgent
 
 
 def _state_env(task: str, sim_backend: str, num_envs: int = 1) -> gym.Env:
-    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    importlib.import_module("mani_skill.envs")  # registers the tasks
 
     return gym.make(task, obs_mode="state", num_envs=num_envs, sim_backend=sim_backend, control_mode="pd_joint_pos")
 
@@ -126,7 +127,7 @@ def main() -> int:
             env.close()
         rows.append({"backend": "physx_cuda, one process", "envs": E, "sim": sim, "clouds": clouds, "policy": policy})
     print(f"ManiSkill {args.task}, {obs_cfg.num_points} points, {args.steps} steps per measurement: env-steps/s")
-    print(f"| backend | envs | sim alone | with clouds | with clouds + STAMP (tiny) |\n| --- | --- | --- | --- | --- |")
+    print("| backend | envs | sim alone | with clouds | with clouds + STAMP (tiny) |\n| --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['backend']} | {r['envs']} | {r['sim']:.1f} | {r['clouds']:.1f} | {r['policy']:.1f} |")
     if args.json:

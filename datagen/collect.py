@@ -2,6 +2,7 @@
 
   python datagen/collect.py --suite metaworld --task assembly --episodes 10 --out data/metaworld/assembly.h5
   python datagen/collect.py --suite maniskill --task PickCube-v1 --episodes 100 --workers 2 --out data/maniskill/PickCube-v1.h5
+  python datagen/collect.py --suite adroit --task door --episodes 10 --out data/adroit/door.h5
 
 Resumable: a killed run leaves complete files only; the same command again
 adds just the missing episodes. An existing file made with other settings is
@@ -36,9 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="datagen/collect.py",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        epilog="MetaWorld episodes run for exactly --max-steps steps; ManiSkill's motion planners end an episode where "
+        epilog="MetaWorld and Adroit episodes run for exactly --max-steps steps; ManiSkill's motion planners end an episode where "
         "their plan ends (at most --max-steps). Only episodes whose success flag became true are kept. "
-        "Suite defaults for camera and crop box: docs/dataset-format.md and docs/maniskill.md.",
+        "Suite defaults for camera and crop box: docs/dataset-format.md, docs/maniskill.md and docs/adroit.md.",
     )
     p.add_argument("--suite", choices=SUITES, default="metaworld", help="simulator suite")
     p.add_argument("--task", help="task name, e.g. assembly or assembly-v3 (see --list-tasks)")
@@ -46,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output .h5 file (parent folders are created)")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel simulator processes")
     p.add_argument("--max-steps", type=positive_int, default=None,
-                   help="steps per episode (metaworld: 200, DP3's convention); for maniskill the longest plan kept (400)")
+                   help="steps per episode (metaworld: 200, adroit: 300, relocate 200, DP3's conventions); "
+                   "for maniskill the longest plan kept (400)")
     p.add_argument("--seed", type=int, default=0, help="base seed; episode j uses a variation derived from (seed, j)")
     p.add_argument("--max-attempts", type=positive_int, default=None, help="give up after this many attempts (default 3*episodes+10)")
     p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
@@ -57,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--sim-backend", help="ManiSkill simulation backend (default physx_cpu)")
     m.add_argument("--robot-uids", help="robot (default: the task's own; panda_wristcam is replaced by panda, whose "
                    "arm is the same, because its hand camera quadruples the CPU render time)")
+    a = p.add_argument_group("adroit")
+    a.add_argument("--expert-weights", help="the DAPG expert's .npz file, or the folder of <task>-v0_dapg_policy.npz files "
+                   "(default: $STAMP_ADROIT_EXPERTS, else ../shared/experts/adroit_dapg/ beside the project; docs/adroit.md)")
+    a.add_argument("--expert-noise", type=float, metavar="SCALE",
+                   help="sample the expert's Gaussian with its std scaled by SCALE, for more diverse demos (default 0: the mean action)")
     p.add_argument("--list-tasks", action="store_true", help="print the suite's task names and exit")
     return p
 
@@ -93,7 +100,8 @@ def main() -> int:
             parser.error(f"--{name} is required (see --help)")
     task = cls.canonical_task(args.task)
     cls.check_expert(task)
-    options = {k: getattr(args, k) for k in ("control_mode", "sim_backend", "robot_uids") if getattr(args, k) is not None}
+    options = {k: getattr(args, k) for k in ("control_mode", "sim_backend", "robot_uids", "expert_weights", "expert_noise")
+               if getattr(args, k) is not None}
     cfg = CollectConfig(suite=args.suite, task=task, obs=obs_config_from_args(args.suite, args, task),
                         max_steps=args.max_steps or cls.default_max_steps(task), seed=args.seed,
                         env_options=cls.check_env_options(options))

@@ -156,6 +156,12 @@ def _flat_layout(state: dict[str, Any], prefix: str = "") -> list[tuple[str, int
     return out
 
 
+def _within_budget(steps: int, max_steps: int) -> None:
+    """A plan may take at most `max_steps` steps: one more fails the attempt."""
+    if steps >= max_steps:
+        raise ExpertFailed(f"the plan is longer than --max-steps {max_steps}")
+
+
 class _ExpertDrive(gym.Wrapper):
     """What a motion planner steps: each reset and step goes through the adapter and is reported."""
 
@@ -171,8 +177,7 @@ class _ExpertDrive(gym.Wrapper):
         return self.adapter.last_raw_obs, {}
 
     def step(self, action):
-        if self.steps >= self.max_steps:
-            raise ExpertFailed(f"the plan is longer than --max-steps {self.max_steps}")
+        _within_budget(self.steps, self.max_steps)
         action = np.asarray(action.cpu() if torch.is_tensor(action) else action, dtype=np.float32).reshape(-1)
         state = self.adapter.get_sim_state()
         result = self.adapter.step(action)
@@ -195,8 +200,7 @@ class _ActionLog(gym.Wrapper):
         return self.env.reset(seed=seed, options={"reconfigure": True})  # a fresh scene, as ManiSkillEnv._reset
 
     def step(self, action):
-        if len(self.actions) >= self.max_steps:
-            raise ExpertFailed(f"the plan is longer than --max-steps {self.max_steps}")
+        _within_budget(len(self.actions), self.max_steps)
         self.actions.append(np.asarray(action, dtype=np.float32).reshape(-1))
         return self.env.step(action)
 

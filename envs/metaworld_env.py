@@ -17,17 +17,14 @@ from typing import Any
 
 import gymnasium as gym
 import metaworld  # noqa: F401  (registers Meta-World/* ids)
-import mujoco
 import numpy as np
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.policies import ENV_POLICY_MAP
 
-from envs.base import ObsConfig, PointCloudEnv, StepResult
+from envs.base import ObsConfig, StepResult
+from envs.mujoco_env import MujocoPointCloudEnv
 from envs.mujoco_camera import MujocoDepthCamera
 from envs.registry import register_suite
-from stamp_ms.pointcloud import CameraPose
-
-_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
 # Upstream noise that says nothing about our data: MetaWorld's observation space has
 # zero-width boxes, and its scripted policies warn about gains we clip anyway.
@@ -42,7 +39,7 @@ METAWORLD_CROP_HIGH = (0.65, 1.05, 0.70)
 
 
 @register_suite("metaworld")
-class MetaWorldEnv(PointCloudEnv):
+class MetaWorldEnv(MujocoPointCloudEnv):
     action_dim = 4
 
     def __init__(self, task: str, obs_config: ObsConfig) -> None:
@@ -118,49 +115,6 @@ class MetaWorldEnv(PointCloudEnv):
         return np.concatenate(
             [self._sim.get_endeff_pos(), d.body("rightclaw").xpos, d.body("leftclaw").xpos]
         ).astype(np.float32)
-
-    def _observe(self, state_obs: np.ndarray) -> dict[str, np.ndarray]:
-        self._last_state_obs = np.asarray(state_obs, dtype=np.float64)
-        cloud = self._camera.cloud(self._sim.data)
-        obs = {
-            "point_cloud": cloud.points,
-            "agent_pos": self._agent_pos(),
-            "full_state": self._last_state_obs.astype(np.float32),
-            "num_padded": np.int32(cloud.num_padded),
-        }
-        if cloud.rgb is not None:
-            obs["point_rgb"] = cloud.rgb
-        return obs
-
-    def world_points(self) -> tuple[np.ndarray, np.ndarray]:
-        """The uncropped back-projected cloud of the current state and each point's geom id (-1: none)."""
-        return self._camera.world_points(self._sim.data)[0], self._camera.render_geom_ids(self._sim.data)
-
-    @property
-    def mj_model(self) -> mujoco.MjModel:
-        return self._sim.model
-
-    @property
-    def mj_data(self) -> mujoco.MjData:
-        return self._sim.data
-
-    # ---- simulator state ------------------------------------------------
-    def get_sim_state(self) -> np.ndarray:
-        m, d = self._sim.model, self._sim.data
-        out = np.empty(mujoco.mj_stateSize(m, _STATE_SPEC), dtype=np.float64)
-        mujoco.mj_getState(m, d, out, _STATE_SPEC)
-        return out
-
-    def set_sim_state(self, state: np.ndarray) -> None:
-        m, d = self._sim.model, self._sim.data
-        mujoco.mj_setState(m, d, np.asarray(state, dtype=np.float64), _STATE_SPEC)
-        mujoco.mj_forward(m, d)
-
-    def camera_pose(self) -> CameraPose:
-        return self._camera.pose(self._sim.data)
-
-    def render_rgb(self) -> np.ndarray:
-        return self._camera.render_rgb(self._sim.data, upright=True, shadows=False)  # video frames: speed over looks
 
     def env_args(self) -> dict[str, Any]:
         return {

@@ -68,13 +68,14 @@ class MujocoDepthCamera:
         return img
 
     def render_geom_ids(self, data: mujoco.MjData) -> np.ndarray:
-        """(H*W,) id of the geom each pixel sees (-1: background), aligned with `world_points`."""
+        """(H*W,) id of the geom each pixel sees (-1: background or a visible site, e.g. a goal marker),
+        aligned with `world_points`."""
         r = self._renderer
         r.enable_segmentation_rendering()
         r.update_scene(data, camera=self.cam_id)
-        seg = r.render()[..., 0].copy()
+        seg = r.render()
         r.disable_segmentation_rendering()
-        return seg.reshape(-1)
+        return np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1).reshape(-1)
 
     def world_points(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray | None]:
         """All pixels as world points (uncropped), with colours when the config asks for them."""
@@ -82,9 +83,26 @@ class MujocoDepthCamera:
         rgb = self.render_rgb(data).reshape(-1, 3) if self.config.rgb else None
         return pts, rgb
 
+    def labelled_points(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """The uncropped back-projected cloud and each point's geom id (-1: none), to check what the camera sees."""
+        return self.world_points(data)[0], self.render_geom_ids(data)
+
     def cloud(self, data: mujoco.MjData) -> SampledCloud:
         pts, rgb = self.world_points(data)
         return make_cloud(pts, self.box, self.config.num_points, rgb, outliers=self.config.remove_outliers)
+
+    def observation(self, data: mujoco.MjData, agent_pos: np.ndarray, full_state: np.ndarray) -> dict[str, np.ndarray]:
+        """The observation dict of `envs.base` for the current state, with the adapter's own state vectors."""
+        cloud = self.cloud(data)
+        obs = {
+            "point_cloud": cloud.points,
+            "agent_pos": np.asarray(agent_pos, dtype=np.float32),
+            "full_state": np.asarray(full_state, dtype=np.float32),
+            "num_padded": np.int32(cloud.num_padded),
+        }
+        if cloud.rgb is not None:
+            obs["point_rgb"] = cloud.rgb
+        return obs
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -1,6 +1,6 @@
 """Suite registry: `@register_suite("name")` on a `PointCloudEnv` subclass, imported on first use.
 
-Each suite's adapter module imports its simulator (MetaWorld/MuJoCo, ManiSkill/SAPIEN), so
+Each suite's adapter module imports its simulator (MetaWorld/MuJoCo, ManiSkill/SAPIEN, gymnasium-robotics), so
 the registry knows suites by name and imports an adapter only when its suite is asked for:
 a MetaWorld user never loads SAPIEN, and the other way round.
 """
@@ -15,6 +15,7 @@ from stamp_ms.errors import StampError
 
 # suite name -> the module whose import registers it
 SUITE_MODULES: dict[str, str] = {
+    "adroit": "envs.adroit_env",
     "metaworld": "envs.metaworld_env",
     "maniskill": "envs.maniskill_env",
 }
@@ -43,4 +44,5 @@ def suite_class(suite: str) -> type[PointCloudEnv]:
 def make_env(suite: str, task: str, obs_config: ObsConfig | None = None, env_options: dict[str, Any] | None = None) -> PointCloudEnv:
     """The one constructor of adapters; `env_options` are the suite's own settings (e.g. ManiSkill's control mode)."""
     cls = suite_class(suite)
-    return cls(cls.canonical_task(task), obs_config or cls.default_obs_config(), **cls.check_env_options(env_options or {}))
+    task = cls.canonical_task(task)
+    return cls(task, obs_config or cls.default_obs_config(task), **cls.check_env_options(env_options or {}))

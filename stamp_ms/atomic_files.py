@@ -43,8 +43,16 @@ def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
 
 
 def is_disk_full(e: BaseException) -> bool:
-    """ENOSPC, also as h5py reports it (an OSError whose errno is unset but whose message says so)."""
-    return isinstance(e, OSError) and (e.errno == errno.ENOSPC or "No space left on device" in str(e))
+    """ENOSPC (or a full quota), also as h5py reports it (an OSError whose errno is unset but whose message says so)."""
+    return isinstance(e, OSError) and (e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left on device" in str(e))
+
+
+def write_failure(path: str | os.PathLike, e: OSError, kept: str, then: str) -> str:
+    """What a user reads when writing `path` failed: why, what is still intact, what to do next."""
+    full = is_disk_full(e)
+    what = "the disk is full" if full else f"cannot write ({e.strerror or e})"
+    fix = "Free space on that disk" if full else f"Make {Path(path).parent} writable"
+    return f"{what} while writing {path}; {kept}. {fix}, then {then}."
 
 
 @contextmanager

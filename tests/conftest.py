@@ -36,3 +36,25 @@ def maniskill_dataset(tmp_path_factory):
     r = run_cli("collect", *MANISKILL_ARGS, "--out", out)
     assert r.returncode == 0, r.stderr
     return out, r
+
+
+ADROIT_ARGS = ("--suite", "adroit", "--task", "hammer", "--episodes", "2", "--max-steps", "60")  # the expert succeeds at step ~37
+
+
+def adroit_experts_or_skip() -> None:
+    """Adroit collection needs the DAPG weights, which live outside the repository (docs/adroit.md)."""
+    from envs.adroit_expert import weights_file, weights_location
+
+    path = weights_file(weights_location(), "hammer")
+    if not path.is_file():
+        pytest.skip(f"Adroit DAPG expert weights not found at {path} (set $STAMP_ADROIT_EXPERTS; see docs/adroit.md)")
+
+
+@pytest.fixture(scope="session")
+def adroit_dataset(tmp_path_factory):
+    """A real 2-episode DAPG-expert hammer collection, shared by the read-only tests."""
+    adroit_experts_or_skip()
+    out = tmp_path_factory.mktemp("collect_adroit") / "hammer.h5"
+    r = run_cli("collect", *ADROIT_ARGS, "--out", out)
+    assert r.returncode == 0, r.stderr
+    return out, r

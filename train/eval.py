@@ -24,7 +24,7 @@ if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(
 import argparse  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from stamp_ms.atomic_files import write_json_atomic  # noqa: E402
+from stamp_ms.atomic_files import write_failure, write_json_atomic  # noqa: E402
 from stamp_ms.cli import positive_int, require_device, run_main  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
 from stamp_ms.rollout import EvaluationAborted  # noqa: E402
@@ -86,7 +86,10 @@ def main() -> int:
     for v in videos:
         print(f"  video: {v}")
     if args.json:
-        write_json_atomic(args.json, report)
+        try:
+            write_json_atomic(args.json, report)
+        except OSError as e:
+            raise StampError(write_failure(args.json, e, "the table above holds the results", "run the same command again")) from e
         print(f"  report: {args.json}")
     return 0
 

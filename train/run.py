@@ -28,7 +28,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from stamp_ms.atomic_files import write_json_atomic  # noqa: E402
+from stamp_ms.atomic_files import write_failure, write_json_atomic  # noqa: E402
 from stamp_ms.cli import positive_int, require_device, run_main  # noqa: E402
 from stamp_ms.data import read_info  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
@@ -69,32 +69,52 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-gating", action="store_true", help="fuse read-outs without the gate (f = r)")
     a.add_argument("--no-action-prior", action="store_true", help="no GRU over past actions")
     a.add_argument("--pyramid-variant", choices=["algorithm1", "window3"], default="algorithm1")
-    a.add_argument("--teacher", choices=["ema", "stopgrad", "online"], default="ema", help="consistency-FM teacher weights")
+    a.add_argument("--time-index", choices=["absolute", "window"], default="absolute",
+                   help="stamp: the frames' time embedding indexes the episode step, or the step within the window")
+    a.add_argument("--teacher", choices=["ema", "stopgrad", "online"], help="stamp: consistency-FM teacher weights (default ema; "
+                   "flowpolicy's is its online weights with gradient, as FlowPolicy trains)")
     a.add_argument("--cfm-delta-t", type=float, help="consistency-FM time step Δt (spec default 0.01; larger learns faster on short CPU runs)")
     a.add_argument("--inference-steps", type=positive_int, help="NFE for flow policies (default 1), DDIM steps for dp3 (default 10)")
+    a.add_argument("--n-act", type=positive_int, help="actions executed per policy call, from a_t on (default 3 for every policy, "
+                   "as DP3 and FlowPolicy on MetaWorld)")
+    o = p.add_argument_group("optimisation (DP3 / FlowPolicy: fp32, no clipping)")
+    o.add_argument("--grad-clip", type=float, help="clip the gradient norm to this (default: no clipping)")
+    o.add_argument("--bf16", action="store_true", help="bf16 autocast (the consistency loss is still formed in fp32)")
     return p
+
+
+def policy_config(args: argparse.Namespace) -> PolicyConfig:
+    """The policy's preset (docs/baselines.md) with the options given; STAMP's ablations refused for the baselines."""
+    overrides = {}
+    if args.policy == "stamp":
+        overrides.update(obs_horizon=args.history + 1, use_pyramid=not args.no_pyramid, use_gating=not args.no_gating,
+                         use_action_prior=not args.no_action_prior, pyramid_variant=args.pyramid_variant,
+                         time_index=args.time_index, teacher=args.teacher or "ema")
+    elif (args.history != 7 or args.no_pyramid or args.no_gating or args.no_action_prior or args.teacher
+          or args.time_index != "absolute"):
+        raise StampError(f"--history/--no-pyramid/--no-gating/--no-action-prior/--teacher/--time-index are STAMP ablations; "
+                         f"{args.policy} trains as its own repository does (docs/baselines.md)")
+    if args.inference_steps:
+        overrides["inference_steps"] = args.inference_steps
+    if args.n_act:
+        overrides["n_action_steps"] = args.n_act
+    if args.cfm_delta_t is not None:
+        if not 0 < args.cfm_delta_t < 0.5:
+            raise StampError(f"--cfm-delta-t must be in (0, 0.5), got {args.cfm_delta_t}")
+        overrides["cfm_delta_t"] = args.cfm_delta_t
+    return make_config(args.policy, args.preset, **overrides)
 
 
 def main() -> int:
     args = build_parser().parse_args()
     require_device(args.device)
-    overrides = {}
-    if args.policy == "stamp":
-        overrides.update(obs_horizon=args.history + 1, use_pyramid=not args.no_pyramid, use_gating=not args.no_gating,
-                         use_action_prior=not args.no_action_prior, pyramid_variant=args.pyramid_variant)
-    elif args.history != 7 or args.no_pyramid or args.no_gating or args.no_action_prior:
-        raise StampError(f"--history/--no-pyramid/--no-gating/--no-action-prior are STAMP ablations; {args.policy} has no memory")
-    overrides["teacher"] = args.teacher
-    if args.inference_steps:
-        overrides["inference_steps"] = args.inference_steps
-    if args.cfm_delta_t is not None:
-        if not 0 < args.cfm_delta_t < 0.5:
-            raise StampError(f"--cfm-delta-t must be in (0, 0.5), got {args.cfm_delta_t}")
-        overrides["cfm_delta_t"] = args.cfm_delta_t
-    pcfg = make_config(args.policy, args.preset, **overrides)
+    pcfg = policy_config(args)
+    if args.grad_clip is not None and not args.grad_clip > 0:
+        raise StampError(f"--grad-clip must be > 0, got {args.grad_clip} (leave it out for no clipping)")
     tcfg = TrainConfig(data=str(args.data), out=str(args.out), epochs=args.epochs, steps=args.steps, batch_size=args.batch_size,
-                       stretch=args.stretch, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed, device=args.device,
-                       num_workers=args.workers, save_every=args.save_every, eval_every=args.eval_every)
+                       stretch=args.stretch, lr=args.lr, warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, bf16=args.bf16,
+                       seed=args.seed, device=args.device, num_workers=args.workers, save_every=args.save_every,
+                       eval_every=args.eval_every)
     if int(os.environ.get("RANK", 0)) == 0:  # one writer per --out: a second training into it refuses at once
         with exclusive_output(args.out, "a training run"):
             return train(args, tcfg, pcfg)
@@ -142,7 +162,8 @@ def make_evaluator(args: argparse.Namespace) -> RolloutEvaluator | None:
         return None
     info = read_info(args.data)  # a missing or corrupt file is an error of its own
     try:
-        spec = rollout_spec({"dataset": {"config": info.config}}, str(args.data))
+        spec = rollout_spec({"dataset": {"config": info.config, "env_args": info.env_args, "num_demos": info.num_demos,
+                                         "total_steps": info.total}}, str(args.data))
     except StampError as e:
         if asked:
             raise
@@ -175,7 +196,12 @@ def write_results(trainer: Trainer, evaluator: RolloutEvaluator, args: argparse.
             "definition": f"final EMA weights (latest.pt, step {trainer.state.step}), {summary['episodes']} evaluation episodes",
             "videos": [str(v) for v in videos], "per_episode": summary["per_episode"]}
         print(format_table(summary, f"final EMA weights on {evaluator.spec.suite}/{evaluator.spec.task}"))
-    out = write_json_atomic(args.out / "results.json", results)
+    try:
+        out = write_json_atomic(args.out / "results.json", results)
+    except OSError as e:
+        raise StampError(write_failure(args.out / "results.json", e, f"the checkpoints are complete (latest.pt, step {trainer.state.step})",
+                                       f"get the final numbers with `python train/eval.py --ckpt {args.out / 'latest.pt'} "
+                                       f"--episodes {args.final_episodes or 100} --json {args.out / 'results.json'}`")) from e
     if "paper_style" in results:
         print(f"paper-style (best {len(best)} of {len(evals)} evaluations x {args.rollout_episodes} episodes): "
               f"{results['paper_style']['success_rate']:.3f}")

@@ -3,18 +3,22 @@
 A run is a pure function of its seed: the batch order comes from (seed, epoch)
 and the noise of each global batch from (seed, step), drawn in full on every
 process and sliced per rank. So `--resume` continues exactly, and DDP over W
-processes trains like one process on the same global batch.
+processes trains like one process on the same global batch. As DP3 and
+FlowPolicy train: fp32 and no gradient clipping unless asked for (spec §8).
+
+A checkpoint carries `format` (CKPT_FORMAT). An older one is migrated on load
+where that is exact, else refused with what to do (`migrate_checkpoint`).
 """
 
 from __future__ import annotations
 
-import errno
 import json
 import math
 import os
 import pickle
+import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -25,16 +29,16 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from stamp_ms.atomic_files import atomic_path, is_disk_full, write_text_atomic
+from stamp_ms.atomic_files import atomic_path, write_failure, write_text_atomic
 from stamp_ms.config_diff import config_differences
-from stamp_ms.data import MinMaxNormalizer, WindowConfig, WindowDataset, read_info
+from stamp_ms.data import MinMaxNormalizer, WindowDataset, read_info
 from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
 from stamp_ms.learning_curve import plot_learning_curve
 from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
 from stamp_ms.models.consistency_fm import FlowNoise
 
-CKPT_FORMAT = 1
+CKPT_FORMAT = 2  # 2: a point-cloud normaliser in the policy; DP3-protocol baselines (issue #9)
 
 
 @dataclass(frozen=True)
@@ -49,7 +53,8 @@ class TrainConfig:
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
     warmup_steps: int = 500
-    grad_clip: float = 1.0
+    grad_clip: float | None = None  # max gradient norm; None: no clipping, as DP3 and FlowPolicy
+    bf16: bool = False  # bf16 autocast; the consistency loss stays fp32 either way
     seed: int = 0
     device: str = "cpu"
     num_workers: int = 0
@@ -84,8 +89,9 @@ def init_distributed(device: str) -> tuple[int, int]:
 
 
 def held_out_action_error(policy: Policy, data: str, cfg: PolicyConfig, max_windows: int = 512, seed: int = 0) -> dict[str, float]:
-    """Mean squared action error (data units) of one-shot predictions on mask/valid windows."""
-    ds = WindowDataset(data, WindowConfig(cfg.obs_horizon, cfg.past_actions, cfg.action_horizon), split="valid")
+    """Mean squared error (data units) of the executed actions a_t .. a_{t+n_act-1} of one-shot predictions on mask/valid
+    windows: the same actions for every policy, whatever its horizon covers."""
+    ds = WindowDataset(data, cfg.window_config(), split="valid")
     if len(ds) == 0:
         return {}
     idx = np.random.default_rng(seed).permutation(len(ds))[:max_windows]
@@ -95,8 +101,9 @@ def held_out_action_error(policy: Policy, data: str, cfg: PolicyConfig, max_wind
     se, n = 0.0, 0
     for batch in loader:
         batch = {k: v.to(device) for k, v in batch.items()}
-        pred = policy.predict_action(batch, generator=g)
-        se += ((pred - batch["actions"]) ** 2).mean(dim=(1, 2)).sum().item()
+        n_act, past = cfg.n_action_steps, cfg.horizon_past
+        pred = policy.predict_action(batch, generator=g)[:, :n_act]
+        se += ((pred - batch["actions"][:, past:past + n_act]) ** 2).mean(dim=(1, 2)).sum().item()
         n += len(pred)
     return {"val_action_mse": se / n}
 
@@ -113,17 +120,18 @@ class Trainer:
         self.tcfg, self.rank, self.world = tcfg, *init_distributed(tcfg.device)
         self.device = torch.device(tcfg.device if not tcfg.device.startswith("cuda") else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
         self.info = read_info(tcfg.data)
-        wcfg = WindowConfig(pcfg.obs_horizon, pcfg.past_actions, pcfg.action_horizon)
-        self.dataset = StretchDataset(tcfg.data, wcfg, split="train", stretch=tcfg.stretch)
-        if len(self.dataset.demos) == 0:
+        stored = WindowDataset(tcfg.data, replace(pcfg.window_config(), num_points=None), split="train")
+        if len(stored.demos) == 0:
             raise StampError(f"{tcfg.data} has no demos in mask/train")
-        WindowDataset(tcfg.data, wcfg, split=None).check_values()  # NaN, missing or unreadable arrays: now, not hours in
+        WindowDataset(tcfg.data, stored.cfg, split=None).check_values()  # NaN, missing or unreadable arrays: now, not hours in
+        pcfg = replace(pcfg, num_points=self._num_points(pcfg, stored.obs_shape("point_cloud")[0]))
+        self.dataset = StretchDataset(tcfg.data, pcfg.window_config(), split="train", stretch=tcfg.stretch)
         actions, states = self.dataset.all_actions(), self.dataset.all_obs("agent_pos")
-        num_points = self.dataset.obs_shape("point_cloud")[0]
-        pcfg = PolicyConfig.from_dict({**pcfg.to_dict(), "action_dim": actions.shape[1], "state_dim": states.shape[1], "num_points": num_points})
+        pcfg = PolicyConfig.from_dict({**pcfg.to_dict(), "action_dim": actions.shape[1], "state_dim": states.shape[1]})
         self.pcfg = pcfg
+        norms = [MinMaxNormalizer.fit(x) for x in (actions, states, self.dataset.obs_limits("point_cloud"))]
         torch.manual_seed(tcfg.seed)  # initial weights
-        self.policy = make_policy(pcfg, MinMaxNormalizer.fit(actions), MinMaxNormalizer.fit(states)).to(self.device)
+        self.policy = make_policy(pcfg, *norms).to(self.device)
         self.ema = EMA(self.policy, pcfg.ema_power, pcfg.ema_max_decay)
         self.model = DistributedDataParallel(self.policy) if self.world > 1 else self.policy
         self.opt = torch.optim.AdamW(self.policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
@@ -139,6 +147,13 @@ class Trainer:
         self._saved: dict[str, int] = {}  # checkpoint name -> the step it holds on disk (known to this process)
         self._purge_step: int | None = None  # set on resume: TensorBoard hides events from there on
 
+    def _num_points(self, pcfg: PolicyConfig, stored: int) -> int:
+        """The policy's points per cloud: its preset's (FPS-subsampled from the stored ones), or all a smaller file has."""
+        if stored < pcfg.num_points and self.rank == 0:
+            print(f"note: {self.tcfg.data} stores {stored} points per cloud, fewer than {pcfg.policy}'s {pcfg.num_points}; "
+                  f"training on {stored}", file=sys.stderr)
+        return min(stored, pcfg.num_points)
+
     def _lr_factor(self, step: int) -> float:
         w = self.tcfg.warmup_steps
         if step < w:
@@ -150,7 +165,7 @@ class Trainer:
     def checkpoint_dataset(self) -> dict[str, Any]:
         """The dataset's metadata a checkpoint carries: how to rebuild its environment, and its identity for --resume."""
         return {"path": self.info.path, "suite": self.info.suite, "task": self.info.task, "env_args": self.info.env_args,
-                "config": self.info.config, "num_demos": self.info.num_demos}
+                "config": self.info.config, "num_demos": self.info.num_demos, "total_steps": self.info.total}
 
     def checkpoint(self) -> dict[str, Any]:
         return {
@@ -178,17 +193,16 @@ class Trainer:
         return path
 
     def _unsaved(self, path: Path, e: OSError) -> str:
-        full = is_disk_full(e) or e.errno == errno.EDQUOT
-        what = "the disk is full" if full else f"cannot write ({e.strerror or e})"
         if path.name in self._saved:
             kept = f"{path.name} is untouched: it holds step {self._saved[path.name]}"
         else:
             kept = f"the previous {path.name} is untouched" if path.exists() else f"no {path.name} was written"
+        return write_failure(f"{path} at step {self.state.step}", e, f"{kept} (a checkpoint replaces the old one only once written in full)",
+                             f"run {self._again()} (or choose another --out)")
+
+    def _again(self) -> str:
         latest = self._saved.get("latest.pt")
-        again = f"run the same command with --resume to continue from step {latest}" if latest is not None else "run the same command again"
-        fix = "free space on that disk" if full else f"make {self.out} writable"
-        return (f"{what} while writing {path} at step {self.state.step}; {kept} (a checkpoint replaces the old one only "
-                f"once written in full). {fix[0].upper() + fix[1:]} (or choose another --out), then {again}.")
+        return f"the same command with --resume to continue from step {latest}" if latest is not None else "the same command again"
 
     def load(self, path: str | os.PathLike) -> None:
         ck = load_checkpoint(path)
@@ -235,14 +249,23 @@ class Trainer:
     def _log(self, scalars: dict[str, float]) -> None:
         if self.rank != 0:
             return
-        if self._writer is None:
-            from torch.utils.tensorboard import SummaryWriter
+        log = self.out / "metrics.jsonl"
+        try:
+            if self._writer is None:
+                from torch.utils.tensorboard import SummaryWriter
 
-            self._writer = SummaryWriter(str(self.out / "tb"), purge_step=self._purge_step)
-        for k, v in scalars.items():
-            self._writer.add_scalar(k, v, self.state.step)
-        with open(self.out / "metrics.jsonl", "a") as fh:
-            fh.write(json.dumps({"step": self.state.step, "epoch": self.state.epoch, **scalars}) + "\n")
+                self._writer = SummaryWriter(str(self.out / "tb"), purge_step=self._purge_step)
+            for k, v in scalars.items():
+                self._writer.add_scalar(k, v, self.state.step)  # TensorBoard's writer thread reports a failed write here
+            with open(log, "a") as fh:
+                fh.write(json.dumps({"step": self.state.step, "epoch": self.state.epoch, **scalars}) + "\n")
+        except OSError as e:
+            raise StampError(self._unlogged(f"the training log ({log} and {self.out / 'tb'})", e)) from e
+
+    def _unlogged(self, what: str, e: OSError) -> str:
+        kept = (f"the checkpoints are untouched (latest.pt holds step {self._saved['latest.pt']}; a resume trims the log to it)"
+                if "latest.pt" in self._saved else "no checkpoint was written yet")
+        return write_failure(f"{what} at step {self.state.step}", e, kept, f"run {self._again()}")
 
     # ---- the loop -------------------------------------------------------
     def global_noise(self, step: int, global_batch: int) -> FlowNoise:
@@ -256,7 +279,7 @@ class Trainer:
         end = min(self.total_steps, stop_at or self.total_steps)
         self.out.mkdir(parents=True, exist_ok=True)
         bar = tqdm(total=self.total_steps, initial=st.step, disable=not progress or self.rank != 0, dynamic_ncols=True, desc=self.pcfg.policy)
-        use_amp = self.device.type == "cuda"
+        max_norm = tcfg.grad_clip if tcfg.grad_clip is not None else math.inf  # inf: the norm, for the log, unclipped
         t_log, n_log = time.perf_counter(), 0
         while st.step < end:
             self.batches.set_epoch(st.epoch, st.batch_in_epoch)
@@ -266,11 +289,11 @@ class Trainer:
                 batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
                 B = len(batch["actions"])
                 noise = self.global_noise(st.step, B * self.world).slice(slice(self.rank * B, (self.rank + 1) * B)).to(self.device)
-                with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=tcfg.bf16):
                     loss, logs = self.model_loss(batch, noise)
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
-                gnorm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), tcfg.grad_clip).item()
+                gnorm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), max_norm).item()
                 if not (math.isfinite(gnorm) and math.isfinite(logs["loss"])):  # both already synced scalars
                     bar.close()
                     raise StampError(self._diverged(logs["loss"], gnorm))
@@ -318,7 +341,7 @@ class Trainer:
 
     def model_loss(self, batch: dict[str, torch.Tensor], noise: FlowNoise) -> tuple[torch.Tensor, dict[str, Any]]:
         """The loss through `self.model`: the policy itself, or its DDP wrapper (Policy.forward is compute_loss)."""
-        teacher = self.ema.model if self.pcfg.teacher == "ema" else None
+        teacher = self.ema.model if self.pcfg.teacher == "ema" and self.pcfg.generator == "cfm" else None
         return self.model(batch, noise, teacher)
 
     def evaluate(self) -> dict[str, float]:
@@ -336,8 +359,11 @@ class Trainer:
             if value < self.state.best_metric:
                 self.state.best_metric = value
                 self.save("best.pt")
-            plot_learning_curve(self.out / "metrics.jsonl", self.out / "learning_curve.png",
-                                f"{self.pcfg.policy}/{self.pcfg.preset} on {self.info.task}")
+            try:
+                plot_learning_curve(self.out / "metrics.jsonl", self.out / "learning_curve.png",
+                                    f"{self.pcfg.policy}/{self.pcfg.preset} on {self.info.task}")
+            except OSError as e:
+                raise StampError(self._unlogged(str(self.out / "learning_curve.png"), e)) from e
         return metrics
 
 
@@ -359,9 +385,29 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
                          "it could run code. stamp-ms checkpoints never do; use one written by train/run.py.") from e
     except Exception as e:  # torch raises several types for a damaged file
         raise StampError(f"{p} is not a readable checkpoint ({type(e).__name__}: {e}); it may be truncated") from e
-    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT or "policy_config" not in ck:
+    if not isinstance(ck, dict) or ck.get("format") not in (1, CKPT_FORMAT) or "policy_config" not in ck:
         raise StampError(f"{p} is not a stamp-ms checkpoint (format {CKPT_FORMAT})")
-    return ck
+    return migrate_checkpoint(ck, p)
+
+
+def migrate_checkpoint(ck: dict[str, Any], path: Path) -> dict[str, Any]:
+    """An older checkpoint in the current format, as robomimic's `update_config` does, where that is exact; else refused.
+
+    Format 1 had no point-cloud normaliser and built the baselines another way (a fuse layer, a horizon from a_t).
+    A format-1 stamp is exact in format 2: an identity point normaliser (low -1, high 1) and the new config fields at
+    their defaults compute what it computed. A format-1 dp3 / flowpolicy is not the published baseline and its weights
+    do not fit the current one: it is refused."""
+    if ck["format"] == CKPT_FORMAT:
+        return ck
+    policy = ck["policy_config"].get("policy")
+    if policy != "stamp":
+        raise StampError(f"{path} is a format-1 {policy} checkpoint, written before {policy} followed its own repository "
+                         "(per-frame features concatenated, a horizon from a_{t-1}, 512 points, point normalisation); "
+                         "its weights do not fit the current model. Retrain it with train/run.py.")
+    identity = {"point_norm.low": -torch.ones(3), "point_norm.high": torch.ones(3)}
+    config = PolicyConfig.from_dict(ck["policy_config"]).to_dict()  # the new fields at their (format-1) defaults
+    return {**ck, "format": CKPT_FORMAT, "policy_config": config, "model": {**ck["model"], **identity},
+            "ema": {**ck["ema"], "model": {**ck["ema"]["model"], **identity}}}
 
 
 def policy_from_checkpoint(path: str | os.PathLike, use_ema: bool = True) -> tuple[Policy, dict[str, Any]]:

@@ -48,19 +48,19 @@ class StretchDataset(WindowDataset):
         g = self._h5()[f"data/{self.demos[d]}"]
         n, T_o = self.lengths[d], self.cfg.obs_horizon
         lo, hi = max(0, t0 - T_o + 1), t0 + L
-        out: dict[str, np.ndarray] = {f"frame_{k}": read_array(g, f"obs/{k}", np.s_[lo:hi]) for k in self.cfg.obs_keys}
+        out: dict[str, np.ndarray] = {f"frame_{k}": self.read_frames(g, d, k, lo, hi) for k in self.cfg.obs_keys}
         out["frame_timesteps"] = np.arange(lo, hi, dtype=np.int64)
         idx = [window_indices(t, n, self.cfg) for t in range(t0, t0 + L)]
         out["frame_index"] = np.stack([w["frames"] - lo for w in idx])
-        a_lo = max(0, t0 - self.cfg.past_actions)
-        a_hi = min(n, t0 + L - 1 + self.cfg.action_horizon)
+        a_lo = max(0, t0 - max(self.cfg.past_actions, self.cfg.horizon_past))
+        a_hi = min(n, t0 + L - 1 - self.cfg.horizon_past + self.cfg.action_horizon)
         acts = read_array(g, "actions", np.s_[a_lo:a_hi])
-        past = np.stack([acts[w["past"] - a_lo] for w in idx]) if self.cfg.past_actions else np.zeros((L, 0, acts.shape[1]), np.float32)
         valid = np.stack([w["past_valid"] for w in idx])
+        past = np.stack([acts[w["past"] - a_lo] for w in idx])
         out["past_actions"] = np.where(valid[..., None], past, 0.0).astype(np.float32)
         out["past_action_mask"] = valid
-        out["actions"] = np.stack([acts[w["future"] - a_lo] for w in idx]).astype(np.float32)
-        out["action_pad"] = np.stack([w["future_pad"] for w in idx])
+        out["actions"] = np.stack([acts[w["targets"] - a_lo] for w in idx]).astype(np.float32)
+        out["action_pad"] = np.stack([w["target_pad"] for w in idx])
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
 
 

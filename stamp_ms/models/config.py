@@ -1,15 +1,18 @@
 """Policy configuration: one dataclass for stamp, flowpolicy and dp3, with presets.
 
-Defaults are stamp-spec.md's; `make_config(policy, preset, **overrides)` is the
-only way the rest of the project builds one, and `validate()` fails early with
-a message that says what to change.
+Defaults are stamp-spec.md's; each baseline's differing defaults are its preset
+in `POLICY_PRESETS`, taken from its own repository (spec §7; docs/baselines.md
+lists them beside the reference values). `make_config(policy, preset, **overrides)`
+is the only way the rest of the project builds one, and `validate()` fails early
+with a message that says what to change.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from stamp_ms.data.window_dataset import WindowConfig
 from stamp_ms.errors import StampError
 
 POLICIES = ("stamp", "flowpolicy", "dp3")
@@ -27,18 +30,21 @@ class PolicyConfig:
     # windows (spec: "Shapes and windows")
     obs_horizon: int = 8  # T_o; L_0 = T_o - 1 history frames
     past_actions: int = 4  # k_a
-    action_horizon: int = 4  # H
-    n_action_steps: int = 4  # executed per call
+    action_horizon: int = 4  # H: actions predicted per call
+    horizon_past: int = 0  # of those, before a_t (DP3 / FlowPolicy: T_o - 1 = 1, the horizon is a_{t-1} .. a_{t+2})
+    n_action_steps: int = 3  # n_act: executed per call, from a_t on (DP3 and FlowPolicy execute 3 on MetaWorld)
     # shapes of the data (filled from the dataset)
     action_dim: int = 4
     state_dim: int = 9
-    num_points: int = 1024
+    num_points: int = 1024  # per cloud; a larger stored cloud is farthest-point subsampled to this (baselines: 512)
     # encoder (spec §1)
     point_dims: tuple[int, ...] = (64, 128, 256)
     point_out: int = 64
     state_dims: tuple[int, ...] = (64, 64)
     token_dim: int = 128  # D_o
-    time_embedding: bool = True  # absolute-episode-step embedding added to both branches
+    fuse_frame: bool = True  # Linear + LayerNorm over [z_pc, z_s] -> D_o; off: the two features concatenated (DP3)
+    time_embedding: bool = True  # time-index embedding added to both branches
+    time_index: str = "absolute"  # absolute episode step, or "window": steps relative to the window (ablation, spec §6)
     max_episode_steps: int = 1000  # range of the sinusoidal embedding
     # memory pyramid (spec §2)
     use_pyramid: bool = True
@@ -73,6 +79,16 @@ class PolicyConfig:
     def history_len(self) -> int:
         return self.obs_horizon - 1
 
+    @property
+    def frame_dim(self) -> int:
+        """Width of one frame's token: D_o, or the two concatenated features without the fuse layer."""
+        return self.token_dim if self.fuse_frame else self.point_out + self.state_dims[-1]
+
+    def window_config(self) -> WindowConfig:
+        """The training windows this policy learns from."""
+        return WindowConfig(self.obs_horizon, self.past_actions, self.action_horizon, horizon_past=self.horizon_past,
+                            num_points=self.num_points)
+
     def validate(self) -> "PolicyConfig":
         if self.policy not in POLICIES:
             raise StampError(f"unknown policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
@@ -83,18 +99,25 @@ class PolicyConfig:
             if L0 < 3 or L0 % 2 == 0:
                 raise StampError(f"the memory pyramid needs an odd history L_0 >= 3 (7 -> 5 -> 3 -> 1); got L_0 = {L0} "
                                  f"(obs_horizon {self.obs_horizon}). Use --history 3, 5 or 7.")
-        if self.pyramid_variant not in ("algorithm1", "window3"):
-            raise StampError(f"pyramid_variant must be algorithm1 or window3, got {self.pyramid_variant!r}")
-        if self.teacher not in ("ema", "stopgrad", "online"):
-            raise StampError(f"teacher must be ema, stopgrad or online, got {self.teacher!r}")
-        if self.generator not in ("cfm", "ddim"):
-            raise StampError(f"generator must be cfm or ddim, got {self.generator!r}")
-        if not 1 <= self.n_action_steps <= self.action_horizon:
-            raise StampError(f"n_action_steps must be in 1..action_horizon ({self.action_horizon}), got {self.n_action_steps}")
+        choices = {"pyramid_variant": ("algorithm1", "window3"), "teacher": ("ema", "stopgrad", "online"),
+                   "generator": ("cfm", "ddim"), "time_index": ("absolute", "window")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise StampError(f"{name} must be {' or '.join(allowed)}, got {getattr(self, name)!r}")
+        if not 0 <= self.horizon_past < self.action_horizon:
+            raise StampError(f"horizon_past must be in 0..action_horizon-1 ({self.action_horizon - 1}), got {self.horizon_past}")
+        future = self.action_horizon - self.horizon_past
+        if not 1 <= self.n_action_steps <= future:
+            raise StampError(f"n_action_steps (--n-act) must be in 1..{future}, the predicted actions from a_t on "
+                             f"(horizon {self.action_horizon}, {self.horizon_past} before a_t); got {self.n_action_steps}")
+        if not 0.0 <= self.inpaint_prob <= 1.0:
+            raise StampError(f"inpaint_prob must be in [0, 1], got {self.inpaint_prob}")
         if any(d % self.n_groups for d in self.down_dims):
             raise StampError(f"every U-Net width must divide by n_groups={self.n_groups}: {self.down_dims}")
         if self.inference_steps < 1:
             raise StampError("inference_steps must be >= 1")
+        if self.num_points < 1:
+            raise StampError(f"num_points must be >= 1, got {self.num_points}")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -110,15 +133,23 @@ class PolicyConfig:
         return cls(**{k: tuple(v) if k in tuples else v for k, v in d.items()}).validate()
 
 
+# DP3 and FlowPolicy as their repositories train them (spec §7): 2 frames whose per-frame point and state features are
+# concatenated, a horizon of 4 from a_{t-1}, 512 points, no time embedding, memory, gating, prior or inpainting.
+_BASELINE: dict[str, Any] = dict(obs_horizon=2, past_actions=0, horizon_past=1, num_points=512, fuse_frame=False,
+                                 time_embedding=False, use_pyramid=False, use_gating=False, use_action_prior=False,
+                                 inpaint_prob=0.0)
+POLICY_PRESETS: dict[str, dict[str, Any]] = {
+    "stamp": {},
+    "flowpolicy": {**_BASELINE, "teacher": "online"},  # compute_loss: both branches are the online model, with grad
+    "dp3": {**_BASELINE, "generator": "ddim", "inference_steps": 10},
+}
+
+
 def make_config(policy: str = "stamp", preset: str = "paper", **overrides: Any) -> PolicyConfig:
     """The spec's configuration of `policy` at `preset`, then any overrides."""
     if preset not in UNET_PRESETS:
         raise StampError(f"unknown preset {preset!r}; choose one of {', '.join(UNET_PRESETS)}")
-    base = PolicyConfig(policy=policy, preset=preset, down_dims=UNET_PRESETS[preset])
-    if policy == "dp3":
-        base = replace(base, obs_horizon=2, time_embedding=False, use_pyramid=False, use_gating=False,
-                       use_action_prior=False, generator="ddim", inference_steps=10)
-    elif policy == "flowpolicy":
-        base = replace(base, obs_horizon=2, time_embedding=False, use_pyramid=False, use_gating=False,
-                       use_action_prior=False)
+    if policy not in POLICY_PRESETS:
+        raise StampError(f"unknown policy {policy!r}; choose one of {', '.join(POLICIES)}")
+    base = PolicyConfig(policy=policy, preset=preset, down_dims=UNET_PRESETS[preset], **POLICY_PRESETS[policy])
     return replace(base, **overrides).validate()

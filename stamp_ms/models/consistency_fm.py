@@ -7,7 +7,8 @@ K segments with edges linspace(0, 1, K+1); the segment end s is taken from t.
            when r reaches s, f_r is the true point s a_1 + (1 - s) a_0
   L = mean |f_t - f_r|^2 + alpha mean |v_t - v_r|^2 (velocity term only where r < s)
 Hybrid inpainting reveals a prefix of the future actions with probability p.
-The network sees flow time as t * 99.
+The network sees flow time as t * 99. The loss is formed in fp32 even under bf16
+autocast: f_t - f_r is a difference of O(1) terms that should agree to O(dt).
 """
 
 from __future__ import annotations
@@ -53,8 +54,9 @@ def segment_end(t: torch.Tensor, segments: int) -> torch.Tensor:
 
 
 def cfm_loss(cfg: PolicyConfig, a1: torch.Tensor, noise: FlowNoise, student: VelocityFn, teacher: VelocityFn) -> tuple[torch.Tensor, dict[str, float]]:
-    """Loss over the hidden (not revealed) entries. `teacher` runs under no_grad unless cfg.teacher == 'online'."""
-    a0 = noise.a0
+    """Loss over the hidden (not revealed) entries. `teacher` runs under no_grad unless cfg.teacher == 'online'
+    (FlowPolicy: the online weights, with gradient through both branches)."""
+    a1, a0 = a1.float(), noise.a0.float()
     t = cfg.cfm_eps + (1.0 - cfg.cfm_eps) * noise.u
     r = (t + cfg.cfm_delta_t).clamp(max=1.0)
     s = segment_end(t, cfg.cfm_segments)
@@ -63,13 +65,13 @@ def cfm_loss(cfg: PolicyConfig, a1: torch.Tensor, noise: FlowNoise, student: Vel
     x_t = torch.where(reveal, a1, tb * a1 + (1 - tb) * a0)
     x_r = torch.where(reveal, a1, rb * a1 + (1 - rb) * a0)
 
-    v_t = student(x_t, t)
+    v_t = student(x_t, t).float()
     f_t = x_t + (sb - tb) * v_t
     if cfg.teacher == "online":
-        v_r = teacher(x_r, r)
+        v_r = teacher(x_r, r).float()
     else:
         with torch.no_grad():
-            v_r = teacher(x_r, r)
+            v_r = teacher(x_r, r).float()
     at_end = (r >= s)[:, None, None]
     f_r = torch.where(at_end, sb * a1 + (1 - sb) * a0, x_r + (sb - rb) * v_r)
 

@@ -77,7 +77,7 @@ class MemoryPyramid(nn.Module):
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         self.num_levels = (cfg.history_len - 1) // 2  # K in Algorithm 1
-        self.levels = nn.ModuleList(PyramidLevel(cfg.token_dim, cfg.attn_heads, cfg.pyramid_variant) for _ in range(self.num_levels))
+        self.levels = nn.ModuleList(PyramidLevel(cfg.frame_dim, cfg.attn_heads, cfg.pyramid_variant) for _ in range(self.num_levels))
 
     def forward(self, history: torch.Tensor) -> list[torch.Tensor]:
         """(B, L_0, D) history tokens -> every level of the pyramid, bottom first: [(B, L_0, D), (B, L_0-2, D), ...]."""

@@ -2,10 +2,13 @@
 
     point cloud (N, 3) -> per-point MLP 3-64-128-256 (LN+ReLU) -> max-pool -> Linear 256-64 -> LN  [+ phi(t)]
     agent state (D_s)  -> MLP D_s-64-64                                                            [+ phi(t)]
-    concat -> Linear(128 -> D_o) -> LN = o_t
+    concat -> Linear(128 -> D_o) -> LN = o_t      (fuse_frame off, DP3 / FlowPolicy: the 128-d concat is the token)
 
-phi(t) embeds the frame's absolute episode step, so a frame's token does not
-depend on which window it sits in (this makes exact streaming possible).
+`features` (the two branches, concatenated) is the expensive part and depends on
+the frame only; `tokens` adds the time embedding and fuses. phi(t) embeds the
+frame's absolute episode step by default, so a frame's token does not depend on
+which window it sits in (this makes exact streaming possible); with the
+window-relative index (an ablation) only the features are shared.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ class StateEncoder(nn.Module):
 
 
 class FrameEncoder(nn.Module):
-    """(points, state, step) of F frames -> F tokens of width D_o."""
+    """(points, state, time index) of F frames -> F tokens of width cfg.frame_dim."""
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
@@ -69,13 +72,19 @@ class FrameEncoder(nn.Module):
         if cfg.time_embedding:
             self.time_to_points = nn.Linear(self.time_dim, cfg.point_out)
             self.time_to_state = nn.Linear(self.time_dim, cfg.state_dims[-1])
-        self.fuse = nn.Sequential(nn.Linear(cfg.point_out + cfg.state_dims[-1], cfg.token_dim), nn.LayerNorm(cfg.token_dim))
+        width = cfg.point_out + cfg.state_dims[-1]
+        self.fuse = nn.Sequential(nn.Linear(width, cfg.token_dim), nn.LayerNorm(cfg.token_dim)) if cfg.fuse_frame else nn.Identity()
 
-    def forward(self, points: torch.Tensor, state: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        z_pc = self.points(points)  # (F, 64)
-        z_s = self.state(state)  # (F, 64)
+    def features(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """(F, N, 3), (F, D_s) -> [z_pc, z_s] (F, 128)."""
+        return torch.cat([self.points(points), self.state(state)], dim=-1)
+
+    def tokens(self, features: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        """(..., 128) features and (...) time indices -> (..., frame_dim) tokens."""
         if self.time_embedding:
             phi = sinusoidal_embedding(steps, self.time_dim)
-            z_pc = z_pc + self.time_to_points(phi)
-            z_s = z_s + self.time_to_state(phi)
-        return self.fuse(torch.cat([z_pc, z_s], dim=-1))  # (F, D_o)
+            features = features + torch.cat([self.time_to_points(phi), self.time_to_state(phi)], dim=-1)
+        return self.fuse(features)
+
+    def forward(self, points: torch.Tensor, state: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        return self.tokens(self.features(points, state), steps)

@@ -9,6 +9,11 @@ whole window (tested to < 1e-5 in float32). A frame with timestep 0 starts an
 episode for its environment: its caches restart as the spec pads, with the
 first frame repeated.
 
+With the window-relative time index (an ablation) a frame's token changes as the
+window slides, so the cache holds the last T_o frames' features (the point and
+state encoders, still run once per frame) and `act` rebuilds the tokens and the
+pyramid from them: also equal to recomputing the whole window.
+
 `observe` takes every new frame (the policy sees each environment step, also
 while a chunk executes); `act` samples a chunk for the environments that need
 one. Both work on any subset of the environments.
@@ -18,7 +23,7 @@ from __future__ import annotations
 
 import torch
 
-from stamp_ms.models.policy import Policy
+from stamp_ms.models.policy import Policy, window_position
 
 
 class StreamingPolicy:
@@ -27,8 +32,12 @@ class StreamingPolicy:
             raise ValueError(f"streaming applies to stamp; {policy.cfg.policy} sees {policy.cfg.obs_horizon} frames and needs no cache")
         self.policy = policy.eval()
         self.num_envs = num_envs
-        self.banks: list[torch.Tensor] | None = None  # level l: (num_envs, L_l, D)
-        self.token: torch.Tensor | None = None  # (num_envs, D): each env's newest frame token
+        self.relative = policy.cfg.time_index == "window"
+        # absolute index: level l of the pyramid (num_envs, L_l, D) and each env's newest frame token (num_envs, D);
+        # window-relative index: banks = [the last T_o frames' features (num_envs, T_o, F)], steps (num_envs, T_o)
+        self.banks: list[torch.Tensor] | None = None
+        self.token: torch.Tensor | None = None
+        self.steps: torch.Tensor | None = None
         self.started: torch.Tensor | None = None  # (num_envs,) bool: has this env seen its timestep-0 frame
 
     def _levels(self) -> list[torch.nn.Module]:
@@ -49,25 +58,33 @@ class StreamingPolicy:
         return new
 
     def _allocate(self, dim: int, device: torch.device) -> None:
-        L0 = self.policy.cfg.history_len
-        self.banks = [torch.zeros(self.num_envs, L0 - 2 * i, dim, device=device) for i in range(len(self._levels()) + 1)]
-        self.token = torch.zeros(self.num_envs, dim, device=device)
+        cfg = self.policy.cfg
+        if self.relative:
+            self.banks = [torch.zeros(self.num_envs, cfg.obs_horizon, dim, device=device)]
+            self.steps = torch.zeros(self.num_envs, cfg.obs_horizon, dtype=torch.long, device=device)
+        else:
+            L0 = cfg.history_len
+            self.banks = [torch.zeros(self.num_envs, L0 - 2 * i, cfg.frame_dim, device=device) for i in range(len(self._levels()) + 1)]
+            self.token = torch.zeros(self.num_envs, cfg.frame_dim, device=device)
         self.started = torch.zeros(self.num_envs, dtype=torch.bool, device=device)
 
     @torch.no_grad()
     def observe(self, frame: dict[str, torch.Tensor], env_ids: torch.Tensor | None = None) -> None:
         """frame: point_cloud (B, N, 3), agent_pos (B, D_s), timesteps (B,) of environments `env_ids` (default: all)."""
         p = self.policy
-        token = p.encoder(frame["point_cloud"], p.state_norm.normalize(frame["agent_pos"]), frame["timesteps"])
+        features = p.frame_features(frame["point_cloud"], frame["agent_pos"])
+        steps = frame["timesteps"]
         if self.banks is None:
-            self._allocate(token.shape[-1], token.device)
-        start = frame["timesteps"] == 0
+            self._allocate(features.shape[-1], features.device)
+        start = steps == 0
+        if self.relative:
+            self._observe_features(features, steps, start, env_ids)
+            return
+        token = p.encoder.tokens(features, steps)
         if env_ids is None and not bool(start.any()) and bool(self.started.all()):  # every env mid-episode: no gather/scatter
             self.banks, self.token = self._advance(self.banks, self.token), token
             return
-        ids = env_ids if env_ids is not None else torch.arange(self.num_envs, device=token.device)
-        if not bool((start | self.started[ids]).all()):
-            raise ValueError("the first streamed frame of every environment must have timestep 0")
+        ids = self._ids(env_ids, start, token.device)
         cont, fresh = ids[~start], ids[start]
         if len(cont):  # the common case: mid-episode, M^(0) takes the previous frame's token
             for bank, new in zip(self.banks, self._advance([b[cont] for b in self.banks], self.token[cont])):
@@ -79,18 +96,37 @@ class StreamingPolicy:
         self.token[ids] = token
         self.started[ids] = True
 
+    def _ids(self, env_ids: torch.Tensor | None, start: torch.Tensor, device: torch.device) -> torch.Tensor:
+        ids = env_ids if env_ids is not None else torch.arange(self.num_envs, device=device)
+        if not bool((start | self.started[ids]).all()):
+            raise ValueError("the first streamed frame of every environment must have timestep 0")
+        return ids
+
+    def _observe_features(self, features: torch.Tensor, steps: torch.Tensor, start: torch.Tensor, env_ids: torch.Tensor | None) -> None:
+        """Window-relative index: shift each env's last T_o features (an episode's start: its first frame repeated)."""
+        ids = self._ids(env_ids, start, features.device)
+        T = self.policy.cfg.obs_horizon
+        frames = torch.cat([self.banks[0][ids, 1:], features[:, None]], dim=1)
+        frames[start] = features[start, None].expand(-1, T, -1)
+        times = torch.cat([self.steps[ids, 1:], steps[:, None]], dim=1)
+        times[start] = 0
+        self.banks[0][ids], self.steps[ids] = frames, times
+        self.started[ids] = True
+
     @torch.no_grad()
     def act(self, past: dict[str, torch.Tensor], env_ids: torch.Tensor | None = None,
             generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
         """past: past_actions (B, k_a, D_a), past_action_mask (B, k_a) of `env_ids` -> actions (B, H, D_a)."""
         if self.banks is None:
             raise ValueError("act() before observe(): stream the episode's first frame first")
-        if env_ids is None:
-            token, banks = self.token, self.banks
+        p = self.policy
+        sel = (lambda x: x) if env_ids is None else (lambda x: x[env_ids])  # noqa: E731
+        if self.relative:
+            tokens = p.encoder.tokens(sel(self.banks[0]), window_position(sel(self.steps)))
+            cond = p.condition_from_tokens(tokens, past)
         else:
-            token, banks = self.token[env_ids], [b[env_ids] for b in self.banks]
-        cond = self.policy.condition_from_memory(token, banks, past)
-        return self.policy.sample_actions(cond, generator, noise)
+            cond = p.condition_from_memory(sel(self.token), [sel(b) for b in self.banks], past)
+        return p.sample_actions(cond, generator, noise)
 
     def step(self, frame: dict[str, torch.Tensor], generator: torch.Generator | None = None,
              noise: torch.Tensor | None = None) -> torch.Tensor:

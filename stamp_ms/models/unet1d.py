@@ -2,7 +2,10 @@
 
 The Diffusion Policy / DP3 design: kernel 5, GroupNorm 8, Mish; every residual
 block gets a per-channel scale and bias from [flow-time embedding, cond].
-With H = 4 and three widths the horizon goes 4 -> 2 -> 1 and back.
+With H = 4 and three widths the horizon goes 4 -> 2 -> 1 and back. Under bf16
+autocast (an opt-in) the last 1x1 projection still runs in fp32 and the output is
+fp32: the consistency loss differences two outputs of order Δt, finer than bf16's
+8-bit mantissa resolves.
 """
 
 from __future__ import annotations
@@ -69,4 +72,7 @@ class ConditionalUnet1D(nn.Module):
         for res1, res2, up in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
             x = up(res2(res1(x, feat), feat))
-        return self.final(x).transpose(1, 2)
+        head, project = self.final
+        x = head(x)
+        with torch.autocast(x.device.type, enabled=False):
+            return project(x.float()).transpose(1, 2)

@@ -46,7 +46,7 @@ def test_vector_env_resets_only_the_masked_worker():
 
 
 def test_rollout_spec_errors_name_the_problem():
-    with pytest.raises(StampError, match="suite 'adroit'.*available suites: maniskill, metaworld"):
-        RolloutSpec.from_collect_config({**SPEC.to_dict(), "suite": "adroit"})
+    with pytest.raises(StampError, match="suite 'isaac'.*available suites: adroit, maniskill, metaworld"):
+        RolloutSpec.from_collect_config({**SPEC.to_dict(), "suite": "isaac"})
     with pytest.raises(StampError, match="does not say how its environment was built"):
         RolloutSpec.from_collect_config({"suite": "metaworld", "task": "reach-v3", "obs": {"num_points": 64}})

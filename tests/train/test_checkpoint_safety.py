@@ -1,4 +1,5 @@
-"""Loading a checkpoint never runs code: a pickle with a payload is refused before anything executes."""
+"""Loading a checkpoint never runs code (a pickle with a payload is refused before anything executes); older formats
+migrate where that is exact, else are refused with what to do."""
 
 import os
 import subprocess
@@ -41,3 +42,36 @@ def test_eval_cli_refuses_a_payload(hostile):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "refused" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not marker.exists()
+
+
+def format1_checkpoint(path, policy: str):
+    """A checkpoint as format 1 wrote it: no point normaliser, no horizon_past / fuse_frame / time_index fields."""
+    from stamp_ms.models import make_config, make_policy
+
+    cfg = make_config(policy, "tiny", num_points=32, **({"n_action_steps": 4} if policy == "stamp" else {}))
+    weights = {k: v for k, v in make_policy(cfg).state_dict().items() if not k.startswith("point_norm.")}
+    config = {k: v for k, v in cfg.to_dict().items() if k not in ("horizon_past", "fuse_frame", "time_index")}
+    torch.save({"format": 1, "policy_config": config, "model": weights, "ema": {"model": weights, "step": 3},
+                "dataset": {"config": {}}, "state": {"step": 3}}, path)
+    return weights
+
+
+def test_a_format1_stamp_checkpoint_migrates_exactly(tmp_path):
+    from train.trainer import CKPT_FORMAT, policy_from_checkpoint
+
+    weights = format1_checkpoint(tmp_path / "old.pt", "stamp")
+    policy, ck = policy_from_checkpoint(tmp_path / "old.pt")
+    assert ck["format"] == CKPT_FORMAT == 2 and ck["policy_config"]["time_index"] == "absolute"
+    assert policy.cfg.n_action_steps == 4 and policy.cfg.horizon_past == 0
+    assert all(torch.equal(policy.state_dict()[k], v) for k, v in weights.items())
+    x = torch.randn(5, 32, 3) * 3
+    assert torch.equal(policy.point_norm.normalize(x), x)  # identity: the clouds reach the encoder as format 1 fed them
+
+
+def test_a_format1_baseline_checkpoint_is_refused_with_what_to_do(tmp_path):
+    format1_checkpoint(tmp_path / "old.pt", "dp3")
+    with pytest.raises(StampError, match="format-1 dp3 checkpoint.*Retrain it with train/run.py"):
+        load_checkpoint(tmp_path / "old.pt")
+    torch.save({"format": 7, "policy_config": {}}, tmp_path / "future.pt")
+    with pytest.raises(StampError, match="not a stamp-ms checkpoint"):
+        load_checkpoint(tmp_path / "future.pt")

@@ -87,10 +87,10 @@ def test_corrupt_or_foreign_checkpoints_are_refused_clearly(checkpoint, tmp_path
     r = run_eval("--ckpt", bad, "--episodes", 1)
     assert r.returncode == 2 and "not a readable checkpoint" in r.stderr and "Traceback" not in r.stderr
     ck = load_checkpoint(checkpoint)
-    ck["dataset"]["config"]["suite"] = "adroit"
-    torch.save(ck, tmp_path / "adroit.pt")
-    r = run_eval("--ckpt", tmp_path / "adroit.pt", "--episodes", 1)
-    assert r.returncode == 2 and "suite 'adroit'" in r.stderr and "available suites: maniskill, metaworld" in r.stderr
+    ck["dataset"]["config"]["suite"] = "isaac"
+    torch.save(ck, tmp_path / "isaac.pt")
+    r = run_eval("--ckpt", tmp_path / "isaac.pt", "--episodes", 1)
+    assert r.returncode == 2 and "suite 'isaac'" in r.stderr and "available suites: adroit, maniskill, metaworld" in r.stderr
     r = run_eval("--ckpt", tmp_path / "missing.pt")
     assert r.returncode == 2 and "does not exist" in r.stderr
     r = run_eval("--ckpt", checkpoint, "--num-envs", 0)

@@ -4,7 +4,9 @@ Each fault gives a StampError/DatasetError that names the problem and what to do
 traceback), and leaves the run's files as an uninterrupted run would have them.
 """
 
+import errno
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -214,3 +216,36 @@ def test_a_full_disk_while_saving_keeps_the_previous_checkpoint(small_dataset, t
         assert words in err, (words, err[-3000:])
     assert (out / "latest.pt").read_bytes() == before
     assert not list(out.glob(".tmp-*"))
+
+
+def test_a_full_disk_while_logging_is_a_clear_error(small_dataset, tmp_path):
+    """metrics.jsonl on a full disk (a link to /dev/full: every write fails with ENOSPC)."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.jsonl").symlink_to("/dev/full")
+    r = train_cli("--data", small_dataset, *TINY, "--steps", 3, "--out", out)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    for words in (f"the disk is full while writing the training log ({out / 'metrics.jsonl'}",
+                  "no checkpoint was written yet", "Free space on that disk, then run the same command again"):
+        assert words in r.stderr, (words, r.stderr[-3000:])
+    assert re.search(r"/tb\) at step \d+;", r.stderr), r.stderr[-3000:]  # the first log line (training logs every few steps)
+
+
+def test_a_full_disk_while_writing_results_says_the_checkpoints_are_complete(small_dataset, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+
+    def onto_a_full_disk(path, obj):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(train_run, "write_json_atomic", onto_a_full_disk)
+    monkeypatch.setattr(sys, "argv", ["train/run.py", "--data", str(small_dataset), "--preset", "tiny", "--batch-size", "32",
+                                      "--eval-every", "0", "--rollout-episodes", "0", "--final-episodes", "1", "--rollout-envs", "1",
+                                      "--steps", "3", "--out", str(out)])
+    with pytest.raises(SystemExit) as e:
+        run_main(train_run.main)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err, err[-3000:]
+    for words in (f"the disk is full while writing {out / 'results.json'}", "the checkpoints are complete (latest.pt, step 3)",
+                  f"train/eval.py --ckpt {out / 'latest.pt'} --episodes 1 --json {out / 'results.json'}"):
+        assert words in err, (words, err[-3000:])
+    assert (out / "latest.pt").exists()

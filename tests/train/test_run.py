@@ -1,10 +1,16 @@
-"""train/run.py end to end with rollout evaluation: TensorBoard/metrics, best.pt, results.json, curve, video."""
+"""train/run.py end to end with rollout evaluation: TensorBoard/metrics, best.pt, results.json, curve, video; its options."""
 
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
+import pytest
+
+from stamp_ms.errors import StampError
 from tests.conftest import REPO
+from train.run import build_parser, policy_config
 
 
 def test_training_with_rollouts_writes_the_report(small_dataset, tmp_path):
@@ -27,3 +33,25 @@ def test_training_with_rollouts_writes_the_report(small_dataset, tmp_path):
     assert (out / "learning_curve.png").stat().st_size > 1000 and (out / "best.pt").exists()
     assert list((out / "tb").iterdir())
     assert "paper-style" in r.stdout and "final EMA weights" in r.stdout
+
+
+def test_options_build_each_policys_own_preset():
+    """Issue #9: flowpolicy trains as FlowPolicy (online teacher, no inpainting) unless STAMP's options are given,
+    which the baselines refuse; every option the Makefile's demo passes still parses."""
+    parse = lambda *a: build_parser().parse_args(["--data", "x.h5", *a])  # noqa: E731
+    fp = policy_config(parse("--policy", "flowpolicy"))
+    assert (fp.teacher, fp.inpaint_prob, fp.n_action_steps, fp.horizon_past) == ("online", 0.0, 3, 1)
+    stamp = policy_config(parse("--teacher", "stopgrad", "--time-index", "window", "--n-act", "4"))
+    assert (stamp.teacher, stamp.time_index, stamp.n_action_steps) == ("stopgrad", "window", 4)
+    assert policy_config(parse()).teacher == "ema"
+    for extra in (("--teacher", "ema"), ("--time-index", "window")):
+        with pytest.raises(StampError, match="ablations"):
+            policy_config(parse("--policy", "flowpolicy", *extra))
+    with pytest.raises(StampError, match="n_action_steps"):
+        policy_config(parse("--policy", "dp3", "--n-act", "4"))
+    args = parse("--grad-clip", "1.0", "--bf16")
+    assert args.grad_clip == 1.0 and args.bf16 and parse().grad_clip is None and not parse().bf16
+    makefile = (Path(REPO) / "Makefile").read_text()
+    line = re.search(r"train/run\.py (.*?)\$\(if", makefile, re.S).group(1).replace("\\\n", " ")
+    demo = build_parser().parse_args(line.replace("$(DEMO)", "runs/demo").split() + ["--resume"])
+    assert demo.cfm_delta_t == 0.1 and demo.lr == 2e-3

@@ -1,6 +1,7 @@
 """Training: frame sharing, learning, checkpoints, exact resume, DDP, errors."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -14,7 +15,7 @@ from stamp_ms.data.stretch_batches import StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
 from stamp_ms.models import make_config, make_policy
 from tests.conftest import REPO
-from train.trainer import TrainConfig, Trainer, policy_from_checkpoint
+from train.trainer import TrainConfig, Trainer, held_out_action_error, policy_from_checkpoint
 
 
 def trainer(data, out, policy="stamp", steps=20, batch=32, lr=1e-3, **kw):
@@ -97,9 +98,10 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
     # resuming with another model config is refused, naming the field
     with pytest.raises(StampError, match="use_gating: existing True vs requested False"):
         trainer(small_dataset, tmp_path / "other", steps=12, model={"use_gating": False}).load(tmp_path / "full" / "latest.pt")
-    # the checkpoint alone rebuilds the EMA policy, normalisers and configs included
+    # the checkpoint alone rebuilds the EMA policy, normalisers (the point cloud's too) and configs included
     policy, ck = policy_from_checkpoint(tmp_path / "full" / "latest.pt")
     assert ck["dataset"]["task"] == "reach-v3" and ck["train_config"]["steps"] == 12
+    assert torch.equal(policy.point_norm.high, full.policy.point_norm.high) and ck["format"] == 2
     ds = WindowDataset(small_dataset, WindowConfig(8, 4, 4), split="valid")
     b = window_batch(ds, range(8))
     g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
@@ -137,3 +139,49 @@ def test_cli_errors_are_clear(small_dataset, tmp_path):
     assert r.returncode == 2 and "ablations" in r.stderr
     with pytest.raises(StampError, match="multiple of --stretch"):
         trainer(small_dataset, tmp_path / "w", batch=20)
+
+
+@pytest.mark.parametrize("policy", ["stamp", "flowpolicy", "dp3"])
+def test_every_policy_normalises_the_point_cloud_fitted_on_the_training_clouds(small_dataset, tmp_path, policy):
+    tr = trainer(small_dataset, tmp_path / policy, policy=policy)
+    clouds = WindowDataset(small_dataset, tr.pcfg.window_config(), split="train").all_obs("point_cloud").reshape(-1, 3)
+    assert torch.equal(tr.policy.point_norm.low, torch.as_tensor(clouds.min(0)))
+    assert torch.equal(tr.policy.point_norm.high, torch.as_tensor(clouds.max(0)))
+    assert tr.pcfg.num_points == 128  # the file's 128 points: fewer than either preset asks for
+    assert "point_norm.low" in tr.checkpoint()["ema"]["model"]
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_fp32_and_no_gradient_clipping_unless_asked(small_dataset, tmp_path, monkeypatch, bf16):
+    """DP3 / FlowPolicy neither clip nor autocast; bf16 is an opt-in, under which the loss is still fp32."""
+    seen = {"max_norm": [], "autocast": [], "dtype": []}
+    clip = torch.nn.utils.clip_grad_norm_
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda params, max_norm: seen["max_norm"].append(max_norm) or clip(params, max_norm))
+    model_loss = Trainer.model_loss
+
+    def spy(self, batch, noise):
+        seen["autocast"].append(torch.is_autocast_enabled("cpu"))
+        loss, logs = model_loss(self, batch, noise)
+        seen["dtype"].append(loss.dtype)
+        return loss, logs
+
+    monkeypatch.setattr(Trainer, "model_loss", spy)
+    assert TrainConfig(data="x", out="y").grad_clip is None and not TrainConfig(data="x", out="y").bf16
+    trainer(small_dataset, tmp_path / "run", steps=2, bf16=bf16).train(progress=False)
+    assert all(math.isinf(m) for m in seen["max_norm"]) and len(seen["max_norm"]) == 2
+    assert seen["autocast"] == [bf16, bf16] and seen["dtype"] == [torch.float32] * 2
+
+
+def test_held_out_error_compares_the_executed_actions(small_dataset):
+    """dp3's targets start at a_{t-1}, its predictions at a_t: the error is over a_t .. a_{t+n_act-1} for every policy."""
+    cfg = make_config("dp3", "tiny", num_points=128)
+
+    class Oracle(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+
+        def predict_action(self, batch, generator=None):
+            return batch["actions"][:, cfg.horizon_past:]
+
+    assert held_out_action_error(Oracle(), str(small_dataset), cfg) == {"val_action_mse": 0.0}

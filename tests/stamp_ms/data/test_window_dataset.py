@@ -76,3 +76,33 @@ def test_missing_split_and_key_are_named(dataset_path):
         WindowDataset(dataset_path, WindowConfig(obs_keys=("full_state",)))
     with pytest.raises(DatasetError, match="mask/nope"):
         WindowDataset(dataset_path, split="nope")
+
+
+def test_baseline_windows_cover_the_previous_action(dataset_path):
+    """DP3 / FlowPolicy: horizon 4 = a_{t-1} .. a_{t+2}; before the episode a_0 repeats, after it the last action
+    (DP3's SequenceSampler pads every key by repeating the edge sample)."""
+    ds = WindowDataset(dataset_path, WindowConfig(obs_horizon=2, past_actions=0, action_horizon=4, horizon_past=1))
+    first, mid, last = ds[0], ds[5], ds[11]
+    assert first["actions"][:, 0].tolist() == [100, 100, 101, 102]
+    assert first["action_pad"].tolist() == [True, False, False, False]
+    assert first["agent_pos"][:, 0].tolist() == [100, 100] and first["past_actions"].shape == (0, 2)
+    assert mid["actions"][:, 0].tolist() == [104, 105, 106, 107] and not mid["action_pad"].any()
+    assert last["actions"][:, 0].tolist() == [110, 111, 111, 111]
+    assert last["action_pad"].tolist() == [False, False, True, True]
+
+
+@pytest.mark.parametrize("horizon_past", [0, 1])
+def test_stretches_hold_exactly_the_windows(dataset_path, horizon_past):
+    from stamp_ms.data.stretch_batches import StretchDataset
+
+    cfg = WindowConfig(obs_horizon=3, past_actions=2, action_horizon=4, horizon_past=horizon_past)
+    windows, stretches = WindowDataset(dataset_path, cfg), StretchDataset(dataset_path, cfg, stretch=5)
+    for i, (d, t0, L) in enumerate(stretches.stretches):
+        item = stretches[i]
+        for j in range(L):
+            w = windows[windows.index.index((d, t0 + j))]
+            frames = item["frame_index"][j]
+            assert torch.equal(item["frame_agent_pos"][frames], w["agent_pos"]), (d, t0 + j)
+            assert torch.equal(item["frame_timesteps"][frames], w["timesteps"])
+            for key in ("actions", "action_pad", "past_actions", "past_action_mask"):
+                assert torch.equal(item[key][j], w[key]), (key, d, t0 + j)

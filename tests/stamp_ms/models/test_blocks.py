@@ -1,4 +1,4 @@
-"""Shapes and structure of every block of the model (spec §§1-5)."""
+"""Shapes and structure of every block of the model (spec §§1-5), and each policy's preset (spec §7)."""
 
 import pytest
 import torch
@@ -6,16 +6,21 @@ import torch
 from stamp_ms.errors import StampError
 from stamp_ms.models import make_config, make_policy
 from stamp_ms.models.action_prior import ActionPrior
+from stamp_ms.models.consistency_fm import FlowNoise
 from stamp_ms.models.gated_fusion import GatedFusion
 from stamp_ms.models.memory_pyramid import MemoryPyramid
 from stamp_ms.models.obs_encoder import FrameEncoder
 from stamp_ms.models.unet1d import ConditionalUnet1D
 
 
-def fake_window(cfg, B=3, N=32):
+def tiny(policy, **kw):
+    return make_config(policy, "tiny", **{"num_points": 32, **kw})
+
+
+def fake_window(cfg, B=3):
     T = cfg.obs_horizon
     return {
-        "point_cloud": torch.randn(B, T, N, 3),
+        "point_cloud": torch.randn(B, T, cfg.num_points, 3),
         "agent_pos": torch.randn(B, T, cfg.state_dim),
         "timesteps": torch.arange(T).repeat(B, 1) + 5,
         "past_actions": torch.randn(B, cfg.past_actions, cfg.action_dim),
@@ -80,21 +85,106 @@ def test_action_prior_and_unet_shapes():
 
 @pytest.mark.parametrize("policy", ["stamp", "flowpolicy", "dp3"])
 def test_every_policy_has_one_interface(policy):
-    cfg = make_config(policy, "tiny")
+    cfg = tiny(policy)
     p = make_policy(cfg)
     b = fake_window(cfg)
     loss, logs = p.compute_loss(b, teacher=make_policy(cfg) if cfg.teacher == "ema" else None)
     loss.backward()
     assert torch.isfinite(loss) and "loss" in logs
     a = p.predict_action(b)
-    assert a.shape == (3, cfg.action_horizon, cfg.action_dim)
+    assert a.shape == (3, cfg.action_horizon - cfg.horizon_past, cfg.action_dim)  # from a_t on
     assert p.nfe == (10 if policy == "dp3" else 1)
     assert cfg.obs_horizon == (8 if policy == "stamp" else 2)
 
 
+def test_presets_are_each_policys_own_protocol():
+    """Spec §7 / DP3's dp3.yaml and metaworld_*.yaml / FlowPolicy's flowpolicy.py (docs/baselines.md)."""
+    stamp, fp, dp3 = (make_config(p) for p in ("stamp", "flowpolicy", "dp3"))
+    assert (stamp.action_horizon, stamp.horizon_past, stamp.n_action_steps, stamp.num_points) == (4, 0, 3, 1024)
+    assert (stamp.teacher, stamp.inpaint_prob, stamp.fuse_frame, stamp.time_index) == ("ema", 0.25, True, "absolute")
+    for base in (fp, dp3):  # horizon 4 = a_{t-1} .. a_{t+2}, n_obs_steps 2, executes action_pred[:, 1:4]
+        assert (base.obs_horizon, base.action_horizon, base.horizon_past, base.n_action_steps) == (2, 4, 1, 3)
+        assert (base.num_points, base.fuse_frame, base.past_actions, base.inpaint_prob) == (512, False, 0, 0.0)
+        assert not (base.time_embedding or base.use_pyramid or base.use_gating or base.use_action_prior)
+    assert (fp.generator, fp.teacher, fp.inference_steps) == ("cfm", "online", 1)
+    assert (dp3.generator, dp3.inference_steps, dp3.ddim_train_steps) == ("ddim", 10, 100)
+    with pytest.raises(StampError, match="n_action_steps"):
+        make_config("dp3", n_action_steps=4)  # only a_t .. a_{t+2} lie ahead
+
+
+@pytest.mark.parametrize("policy", ["flowpolicy", "dp3"])
+def test_baseline_condition_is_the_two_frames_features_concatenated(policy):
+    """DP3Encoder / FlowPolicyEncoder: cat([pointnet 64-d, state MLP 64-d]) per frame, 2 frames -> 256-d, no fuse layer."""
+    torch.manual_seed(0)
+    cfg = tiny(policy)
+    p = make_policy(cfg)
+    b = fake_window(cfg)
+    assert not any(k.startswith("encoder.fuse") for k in p.state_dict())
+    points = p.point_norm.normalize(b["point_cloud"].flatten(0, 1))
+    state = p.state_norm.normalize(b["agent_pos"].flatten(0, 1))
+    want = torch.cat([p.encoder.points(points), p.encoder.state(state)], dim=-1).view(3, -1)
+    assert want.shape == (3, 256)
+    torch.testing.assert_close(p.condition(b), want)
+
+
+def test_flowpolicy_loss_is_flowpolicys_compute_loss():
+    """FlowPolicy's compute_loss, written out: both branches are the online network with gradient, nothing inpainted.
+    Flow times avoid the segment ends, where FlowPolicy's boundary rule and spec §6's differ (docs/baselines.md)."""
+    torch.manual_seed(0)
+    cfg = tiny("flowpolicy")
+    p = make_policy(cfg)
+    b = fake_window(cfg, B=6)
+    noise = p.draw_noise(6, torch.Generator().manual_seed(0))
+    assert not noise.reveal.any()
+    noise = FlowNoise(noise.a0, torch.tensor([0.05, 0.2, 0.4, 0.55, 0.7, 0.9]), noise.reveal)
+    p.zero_grad()
+    p.compute_loss(b, noise)[0].backward()
+    ours = {n: q.grad.clone() for n, q in p.named_parameters()}
+
+    p.zero_grad()
+    a1, a0, cond = p.action_norm.normalize(b["actions"]), noise.a0, p.condition(b)
+    t = noise.u * (1 - cfg.cfm_eps) + cfg.cfm_eps
+    r = (t + cfg.cfm_delta_t).clamp(max=1.0)
+    s = torch.where(t <= 0.5, 0.5, 1.0)[:, None, None]
+    tt, rr = t[:, None, None], r[:, None, None]
+    xt, xr = tt * a1 + (1 - tt) * a0, rr * a1 + (1 - rr) * a0
+    vt, vr = p.unet(xt, t * 99, cond), p.unet(xr, r * 99, cond)
+    ft, fr = xt + (s - tt) * vt, xr + (s - rr) * vr
+    loss = ((ft - fr) ** 2).mean((1, 2)) + cfg.cfm_alpha * ((vt - vr) ** 2).mean((1, 2))
+    loss.mean().backward()
+    for n, q in p.named_parameters():
+        torch.testing.assert_close(ours[n], q.grad, rtol=1e-4, atol=1e-8, msg=n)
+
+
+def test_window_relative_time_index_ignores_where_the_window_sits():
+    torch.manual_seed(0)
+    b = fake_window(tiny("stamp"))
+    shifted = {**b, "timesteps": b["timesteps"] + 40}
+    for index, same in (("absolute", False), ("window", True)):
+        torch.manual_seed(0)
+        p = make_policy(tiny("stamp", time_index=index))
+        assert torch.allclose(p.condition(b), p.condition(shifted)) == same, index
+    with pytest.raises(StampError, match="time_index"):
+        tiny("stamp", time_index="episode")
+
+
+def test_bf16_autocast_keeps_the_generator_output_and_the_loss_in_fp32():
+    torch.manual_seed(0)
+    cfg = tiny("stamp", teacher="stopgrad")
+    p = make_policy(cfg)
+    b = fake_window(cfg)
+    noise = p.draw_noise(3, torch.Generator().manual_seed(0))
+    full = p.compute_loss(b, noise)[0]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert p.unet(torch.randn(3, 4, 4), torch.rand(3), torch.randn(3, cfg.cond_dim)).dtype == torch.float32
+        half = p.compute_loss(b, noise)[0]
+    assert half.dtype == torch.float32
+    torch.testing.assert_close(half, full, rtol=0.1, atol=0)
+
+
 @pytest.mark.parametrize("switch", ["use_pyramid", "use_gating", "use_action_prior"])
 def test_ablation_switches_build_and_run(switch):
-    cfg = make_config("stamp", "tiny", **{switch: False})
+    cfg = tiny("stamp", **{switch: False})
     p = make_policy(cfg)
     assert p.predict_action(fake_window(cfg)).shape == (3, 4, 4)
     if switch == "use_action_prior":
@@ -104,7 +194,7 @@ def test_ablation_switches_build_and_run(switch):
 def test_causality_future_frames_do_not_change_the_prediction():
     """With frames shared across windows, the window at step t must ignore frames after t."""
     torch.manual_seed(0)
-    cfg = make_config("stamp", "tiny")
+    cfg = tiny("stamp")
     p = make_policy(cfg).eval()
     F, N = 20, 32
     frames = {"frame_point_cloud": torch.randn(F, N, 3), "frame_agent_pos": torch.randn(F, cfg.state_dim),

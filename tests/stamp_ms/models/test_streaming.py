@@ -1,18 +1,20 @@
 """Streaming inference equals recomputing the whole window, across episode starts and resets."""
 
 import numpy as np
+import pytest
 import torch
 
-from stamp_ms.data.window_dataset import WindowConfig, window_indices
+from stamp_ms.data.window_dataset import window_indices
 from stamp_ms.models import make_config, make_policy
 from stamp_ms.models.streaming import StreamingPolicy
 
 
-def test_streaming_equals_full_window_recompute():
+@pytest.mark.parametrize("time_index", ["absolute", "window"])
+def test_streaming_equals_full_window_recompute(time_index):
     torch.manual_seed(0)
-    cfg = make_config("stamp", "tiny")
+    cfg = make_config("stamp", "tiny", num_points=48, time_index=time_index)
     policy = make_policy(cfg).eval()
-    wcfg = WindowConfig(cfg.obs_horizon, cfg.past_actions, cfg.action_horizon)
+    wcfg = cfg.window_config()
     rng = np.random.default_rng(0)
     # two environments whose episodes end at different steps (lengths 13 then 9; 6 then 16)
     lengths = [[13, 9], [6, 16]]
