@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml constraints.txt scripts/setup_system.sh
 	touch $(STAMP)
 
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=20 tests
 
 # The whole pipeline on 2 CPU cores in about 10 minutes: collect, train a tiny STAMP (Δt = 0.1 learns in
 # 500 CPU steps where the spec's 0.01 does not), evaluate 20 episodes in 2 worker processes, write the report.
