@@ -11,7 +11,7 @@ from stamp_ms.errors import StampError
 
 def add_observation_arguments(g: argparse._ActionsContainer) -> None:
     """--camera, --width, --height, --num-points, --crop-low/--crop-high, --rgb, --remove-outliers (defaults: the suite's)."""
-    g.add_argument("--camera", help="camera name (metaworld default: corner2)")
+    g.add_argument("--camera", help="camera name (defaults: metaworld corner2, maniskill workspace, adroit fixed)")
     g.add_argument("--width", type=positive_int, help="depth image width (default 128)")
     g.add_argument("--height", type=positive_int, help="depth image height (default 128)")
     g.add_argument("--num-points", type=positive_int, help="points per cloud after farthest-point sampling (default 1024)")
