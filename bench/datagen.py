@@ -2,6 +2,7 @@
 
   python bench/datagen.py [--task reach] [--episodes 4] [--workers 2] [--json out.json]
   python bench/datagen.py --suite maniskill --task PickCube-v1 --episodes 3
+  python bench/datagen.py --suite adroit --task door --episodes 2
 
 floor      : simulator step + depth render + Open3D FPS alone, per step (no expert,
              no back-projection/crop, no storage) - what any point-cloud collector pays;
@@ -63,9 +64,9 @@ def _floor_step(env, cfg: CollectConfig, action: np.ndarray) -> tuple[float, flo
         env._observe(raw)  # our filtering + FPS
         t2 = time.perf_counter()
         return 0.0, t1 - t0, t2 - t1
-    cam, sim, box = env._camera, env._sim, env._camera.box
+    cam, sim, box = env._camera, env._sim, env._camera.box  # the MuJoCo suites (MetaWorld, Adroit)
     t0 = time.perf_counter()
-    env._env.step(action)
+    sim.step(action)
     t1 = time.perf_counter()
     depth = cam.render_depth(sim.data)
     t2 = time.perf_counter()
@@ -92,7 +93,7 @@ def main() -> int:
     p.add_argument("--suite", default="metaworld")
     p.add_argument("--task", default="reach")
     p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--max-steps", type=int, default=None, help="default: the suite's (metaworld 200, maniskill 400)")
+    p.add_argument("--max-steps", type=int, default=None, help="default: the suite's (metaworld 200, maniskill 400, adroit 300 / relocate 200)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--json", type=Path)
     args = p.parse_args()
