@@ -3,8 +3,10 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import time  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -15,6 +17,22 @@ def run_cli(script: str, *args: str, timeout: float = 600) -> subprocess.Complet
     """Run a datagen script exactly as a user does: `python datagen/<script>.py ...` from the repo root."""
     return subprocess.run([sys.executable, f"datagen/{script}.py", *map(str, args)], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout)
+
+
+def kill_collection(args: list, out, parts_done: int, timeout: float, poll: float = 0.2) -> list:
+    """Start `collect.py ARGS --out OUT`, `kill -9` it once `parts_done` attempts are finished (or at
+    `timeout` seconds); returns the finished attempts it left in OUT.parts."""
+    from datagen.collection import PartsDir
+
+    proc = subprocess.Popen([sys.executable, "datagen/collect.py", *map(str, args), "--out", str(out)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    parts = PartsDir(out)
+    deadline = time.time() + timeout
+    while time.time() < deadline and not (parts.exists() and len(parts.done()) >= parts_done):
+        time.sleep(poll)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return parts.done()
 
 
 @pytest.fixture(scope="session")

@@ -1,16 +1,11 @@
 import hashlib
-import os
-import signal
-import subprocess
-import sys
-import time
 
 import h5py
 import numpy as np
 
 from datagen.collection import CollectConfig, PartsDir
 from stamp_ms.data import read_info
-from tests.conftest import REPO, run_cli
+from tests.conftest import kill_collection, run_cli
 
 
 def sha(path) -> str:
@@ -71,15 +66,8 @@ def test_extending_keeps_existing_demos(tmp_path, reach_dataset):
 
 def test_killed_run_resumes_with_only_missing_episodes(tmp_path):
     out = tmp_path / "resume.h5"
-    args = ["datagen/collect.py", "--task", "reach", "--episodes", "4", "--max-steps", "80", "--out", str(out)]
-    proc = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    done_before = kill_collection(["--task", "reach", "--episodes", "4", "--max-steps", "80"], out, parts_done=2, timeout=240)
     parts = PartsDir(out)
-    deadline = time.time() + 240
-    while time.time() < deadline and not (parts.exists() and len(parts.done()) >= 2):
-        time.sleep(0.2)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    done_before = parts.done()
     assert len(done_before) >= 2
     assert not out.exists()  # no half-written output
     r = run_cli("collect", "--task", "reach", "--episodes", "4", "--max-steps", "80", "--out", out)

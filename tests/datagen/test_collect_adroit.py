@@ -3,10 +3,6 @@
 import json
 import os
 import pickle
-import signal
-import subprocess
-import sys
-import time
 
 import h5py
 import numpy as np
@@ -16,7 +12,7 @@ from datagen.collection import CollectConfig, PartsDir
 from envs.adroit_expert import DapgPolicy, weights_file, weights_location
 from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
-from tests.conftest import ADROIT_ARGS, REPO, run_cli
+from tests.conftest import ADROIT_ARGS, kill_collection, run_cli
 
 
 def test_expert_demos_are_stored(adroit_dataset):
@@ -63,15 +59,8 @@ def test_other_expert_settings_are_refused(adroit_dataset):
 def test_killed_run_resumes_and_equals_an_uninterrupted_one(tmp_path, adroit_dataset):
     ref, _ = adroit_dataset
     out = tmp_path / "resume.h5"
-    proc = subprocess.Popen([sys.executable, "datagen/collect.py", *ADROIT_ARGS, "--out", str(out)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert len(kill_collection(ADROIT_ARGS, out, parts_done=1, timeout=120, poll=0.05)) >= 1
     parts = PartsDir(out)
-    deadline = time.time() + 120
-    while time.time() < deadline and not (parts.exists() and len(parts.done()) >= 1):
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert len(parts.done()) >= 1
     r = run_cli("collect", *ADROIT_ARGS, "--out", out)
     assert r.returncode == 0, r.stderr
     with h5py.File(out, "r") as a, h5py.File(ref, "r") as b:

@@ -1,18 +1,13 @@
 """ManiSkill collection end to end: motion-planned demos stored, replayed exactly, resumed after kill -9."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 
 import h5py
 import numpy as np
 
 from datagen.collection import CollectConfig, PartsDir
 from stamp_ms.data import read_info
-from tests.conftest import MANISKILL_ARGS, REPO, run_cli
+from tests.conftest import MANISKILL_ARGS, kill_collection, run_cli
 
 
 def test_motion_planned_demos_are_stored(maniskill_dataset):
@@ -53,15 +48,8 @@ def test_replay_is_exact(maniskill_dataset):
 def test_killed_run_resumes_and_equals_an_uninterrupted_one(tmp_path, maniskill_dataset):
     ref, _ = maniskill_dataset
     out = tmp_path / "resume.h5"
-    proc = subprocess.Popen([sys.executable, "datagen/collect.py", *MANISKILL_ARGS, "--out", str(out)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert len(kill_collection(MANISKILL_ARGS, out, parts_done=1, timeout=240)) >= 1 and not out.exists()
     parts = PartsDir(out)
-    deadline = time.time() + 240
-    while time.time() < deadline and not (parts.exists() and len(parts.done()) >= 1):
-        time.sleep(0.2)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert len(parts.done()) >= 1 and not out.exists()
     r = run_cli("collect", *MANISKILL_ARGS, "--out", out)
     assert r.returncode == 0, r.stderr
     with h5py.File(out, "r") as a, h5py.File(ref, "r") as b:

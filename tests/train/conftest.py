@@ -1,6 +1,8 @@
 import pytest
 
+from stamp_ms.models import make_config
 from tests.conftest import run_cli
+from train.trainer import TrainConfig, Trainer
 
 
 @pytest.fixture(scope="session")
@@ -11,3 +13,10 @@ def small_dataset(tmp_path_factory):
                 "--valid-fraction", "0.5", "--out", out)
     assert r.returncode == 0, r.stderr
     return out
+
+
+def tiny_checkpoint(data, out, steps: int = 4, batch_size: int = 16):
+    """latest.pt of a tiny STAMP trained for a few steps: a real checkpoint for evaluation tests (not a good policy)."""
+    tcfg = TrainConfig(data=str(data), out=str(out), steps=steps, batch_size=batch_size, lr=1e-3, warmup_steps=2, eval_every=0)
+    Trainer(tcfg, make_config("stamp", "tiny")).train(progress=False)
+    return out / "latest.pt"

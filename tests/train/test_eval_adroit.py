@@ -6,18 +6,14 @@ import sys
 
 import pytest
 
-from stamp_ms.models import make_config
 from tests.conftest import REPO
-from train.trainer import TrainConfig, Trainer
+from tests.train.conftest import tiny_checkpoint
 
 
 @pytest.fixture(scope="module")
 def adroit_checkpoint(adroit_dataset, tmp_path_factory):
     data, _ = adroit_dataset
-    out = tmp_path_factory.mktemp("adroit_ckpt")
-    tcfg = TrainConfig(data=str(data), out=str(out), steps=4, batch_size=16, lr=1e-3, warmup_steps=2, eval_every=0)
-    Trainer(tcfg, make_config("stamp", "tiny")).train(progress=False)
-    return out / "latest.pt"
+    return tiny_checkpoint(data, tmp_path_factory.mktemp("adroit_ckpt"))
 
 
 def test_eval_runs_adroit_in_two_workers(adroit_checkpoint, tmp_path):

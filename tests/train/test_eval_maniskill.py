@@ -7,19 +7,16 @@ import sys
 import numpy as np
 import pytest
 
-from stamp_ms.models import make_config
 from tests.conftest import REPO
+from tests.train.conftest import tiny_checkpoint
 from train.evaluation import RolloutEvaluator, rollout_spec
-from train.trainer import TrainConfig, Trainer, policy_from_checkpoint
+from train.trainer import policy_from_checkpoint
 
 
 @pytest.fixture(scope="module")
 def maniskill_checkpoint(maniskill_dataset, tmp_path_factory):
     data, _ = maniskill_dataset
-    out = tmp_path_factory.mktemp("maniskill_ckpt")
-    tcfg = TrainConfig(data=str(data), out=str(out), steps=4, batch_size=16, lr=1e-3, warmup_steps=2, eval_every=0)
-    Trainer(tcfg, make_config("stamp", "tiny")).train(progress=False)
-    return out / "latest.pt"
+    return tiny_checkpoint(data, tmp_path_factory.mktemp("maniskill_ckpt"))
 
 
 def test_eval_runs_maniskill_in_workers_with_joint_targets(maniskill_checkpoint, maniskill_dataset, tmp_path):
