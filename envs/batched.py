@@ -54,6 +54,7 @@ class BatchedEnv(abc.ABC):
     action_high: torch.Tensor
     partial_reset: bool = True  # False: all envs restart together (tasks that rebuild their scene on reset)
     description: str = ""  # what runs the envs, for reports
+    restarts: int = 0  # lost workers replaced so far
 
     @abc.abstractmethod
     def reset(self, env_ids: Sequence[int], starts: Sequence[EpisodeStart], record: Sequence[bool] | None = None) -> dict[str, torch.Tensor]:
@@ -84,12 +85,9 @@ class WorkerPoolEnv(BatchedEnv):
     """E spawned worker processes, one `PointCloudGymEnv` each; numpy at the pipes, torch outside."""
 
     def __init__(self, spec: RolloutSpec, num_envs: int, step_timeout_s: float = 300.0) -> None:
-        if num_envs < 1:
-            raise StampError(f"--num-envs must be >= 1, got {num_envs}")
         self.spec, self.num_envs, self.step_timeout_s = spec, num_envs, step_timeout_s
         self.device = torch.device("cpu")
         self.description = f"{num_envs} worker process(es), one {spec.suite} simulator each"
-        self.restarts = 0
         self._vec = self._start()
         space = self._vec.single_action_space
         self.action_low, self.action_high = torch.as_tensor(space.low), torch.as_tensor(space.high)

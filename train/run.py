@@ -35,7 +35,7 @@ from stamp_ms.errors import StampError  # noqa: E402
 from stamp_ms.models import POLICIES, UNET_PRESETS, PolicyConfig, make_config  # noqa: E402
 from stamp_ms.output_lock import exclusive_output  # noqa: E402
 from train.evaluation import RolloutEvaluator, format_table, rollout_spec  # noqa: E402
-from train.trainer import TrainConfig, Trainer  # noqa: E402
+from train.trainer import TrainConfig, Trainer, checkpoint_dataset  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -162,8 +162,7 @@ def make_evaluator(args: argparse.Namespace) -> RolloutEvaluator | None:
         return None
     info = read_info(args.data)  # a missing or corrupt file is an error of its own
     try:
-        spec = rollout_spec({"dataset": {"config": info.config, "env_args": info.env_args, "num_demos": info.num_demos,
-                                         "total_steps": info.total}}, str(args.data))
+        spec = rollout_spec({"dataset": checkpoint_dataset(info)}, str(args.data))
     except StampError as e:
         if asked:
             raise

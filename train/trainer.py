@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from stamp_ms.atomic_files import atomic_path, write_failure, write_text_atomic
 from stamp_ms.config_diff import config_differences
-from stamp_ms.data import MinMaxNormalizer, WindowDataset, read_info
+from stamp_ms.data import DatasetInfo, MinMaxNormalizer, WindowDataset, read_info
 from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
 from stamp_ms.learning_curve import plot_learning_curve
@@ -163,9 +163,7 @@ class Trainer:
 
     # ---- checkpoints ----------------------------------------------------
     def checkpoint_dataset(self) -> dict[str, Any]:
-        """The dataset's metadata a checkpoint carries: how to rebuild its environment, and its identity for --resume."""
-        return {"path": self.info.path, "suite": self.info.suite, "task": self.info.task, "env_args": self.info.env_args,
-                "config": self.info.config, "num_demos": self.info.num_demos, "total_steps": self.info.total}
+        return checkpoint_dataset(self.info)
 
     def checkpoint(self) -> dict[str, Any]:
         return {
@@ -365,6 +363,13 @@ class Trainer:
             except OSError as e:
                 raise StampError(self._unlogged(str(self.out / "learning_curve.png"), e)) from e
         return metrics
+
+
+def checkpoint_dataset(info: DatasetInfo) -> dict[str, Any]:
+    """The dataset's metadata a checkpoint carries: how to rebuild its environment (and its episode length),
+    and its identity for --resume."""
+    return {"path": info.path, "suite": info.suite, "task": info.task, "env_args": info.env_args,
+            "config": info.config, "num_demos": info.num_demos, "total_steps": info.total}
 
 
 def _dataset_identity(d: dict[str, Any]) -> dict[str, Any]:

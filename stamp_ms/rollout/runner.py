@@ -124,7 +124,7 @@ def run_episodes(env: BatchedEnv, agent: PolicyAgent, seeds: Sequence[int], stop
     def partial() -> EvalResult:
         done = [results[j] for j in sorted(finished)]
         return EvalResult(done, agent.plan_ms, agent.plan_batch, agent.observe_ms, n, time.perf_counter() - t0,
-                          {j: r for j, r in recordings.items() if j in finished}, getattr(env, "restarts", 0), env.description)
+                          {j: r for j, r in recordings.items() if j in finished}, env.restarts, env.description)
 
     def keep(envs: np.ndarray, obs: dict[str, torch.Tensor]) -> None:
         rec_envs = [int(e) for e in envs if int(slot[e]) in recordings]
