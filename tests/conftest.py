@@ -19,6 +19,17 @@ def run_cli(script: str, *args: str, timeout: float = 600) -> subprocess.Complet
                           capture_output=True, text=True, timeout=timeout)
 
 
+def assert_same_demos(a_path, b_path, demos, names) -> None:
+    """Arrays `names` of `demos` are bit-equal in two dataset files (a resumed run vs an uninterrupted one)."""
+    import h5py
+    import numpy as np
+
+    with h5py.File(a_path, "r") as a, h5py.File(b_path, "r") as b:
+        for k in demos:
+            for name in names:
+                assert np.array_equal(a[f"data/{k}/{name}"][()], b[f"data/{k}/{name}"][()]), (k, name)
+
+
 def kill_collection(args: list, out, parts_done: int, timeout: float, poll: float = 0.2) -> list:
     """Start `collect.py ARGS --out OUT`, `kill -9` it once `parts_done` attempts are finished (or at
     `timeout` seconds); returns the finished attempts it left in OUT.parts."""

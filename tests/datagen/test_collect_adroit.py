@@ -12,7 +12,7 @@ from datagen.collection import CollectConfig, PartsDir
 from envs.adroit_expert import DapgPolicy, weights_file, weights_location
 from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
-from tests.conftest import ADROIT_ARGS, kill_collection, run_cli
+from tests.conftest import ADROIT_ARGS, assert_same_demos, kill_collection, run_cli
 
 
 def test_expert_demos_are_stored(adroit_dataset):
@@ -63,10 +63,7 @@ def test_killed_run_resumes_and_equals_an_uninterrupted_one(tmp_path, adroit_dat
     parts = PartsDir(out)
     r = run_cli("collect", *ADROIT_ARGS, "--out", out)
     assert r.returncode == 0, r.stderr
-    with h5py.File(out, "r") as a, h5py.File(ref, "r") as b:
-        for k in ("demo_0", "demo_1"):
-            for name in ("obs/point_cloud", "actions", "states"):
-                assert np.array_equal(a[f"data/{k}/{name}"][()], b[f"data/{k}/{name}"][()]), (k, name)
+    assert_same_demos(out, ref, ("demo_0", "demo_1"), ("obs/point_cloud", "actions", "states"))
     assert not parts.exists()
 
 

@@ -7,7 +7,7 @@ import numpy as np
 
 from datagen.collection import CollectConfig, PartsDir
 from stamp_ms.data import read_info
-from tests.conftest import MANISKILL_ARGS, kill_collection, run_cli
+from tests.conftest import MANISKILL_ARGS, assert_same_demos, kill_collection, run_cli
 
 
 def test_motion_planned_demos_are_stored(maniskill_dataset):
@@ -52,10 +52,7 @@ def test_killed_run_resumes_and_equals_an_uninterrupted_one(tmp_path, maniskill_
     parts = PartsDir(out)
     r = run_cli("collect", *MANISKILL_ARGS, "--out", out)
     assert r.returncode == 0, r.stderr
-    with h5py.File(out, "r") as a, h5py.File(ref, "r") as b:
-        for k in ("demo_0", "demo_1"):
-            for name in ("obs/point_cloud", "actions", "states"):
-                assert np.array_equal(a[f"data/{k}/{name}"][()], b[f"data/{k}/{name}"][()]), (k, name)
+    assert_same_demos(out, ref, ("demo_0", "demo_1"), ("obs/point_cloud", "actions", "states"))
     assert not parts.exists()
 
 
