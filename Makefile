@@ -6,7 +6,7 @@ STAMP := .venv/.stamp-installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup test demo bench clean-demo
+.PHONY: setup lint test test-fast demo bench clean-demo
 
 setup: $(STAMP)
 
@@ -17,8 +17,16 @@ $(STAMP): pyproject.toml constraints.txt scripts/setup_system.sh
 	$(PIP) install -q -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
-test: setup
+lint: setup
+	$(PY) -m ruff check .
+
+# The whole suite (the README's test command); lint first, it takes a second.
+test: setup lint
 	$(PY) -m pytest -q --durations=20 tests
+
+# The edit loop: everything not marked slow.
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow" --durations=10 tests
 
 # The whole pipeline on 2 CPU cores in about 10 minutes: collect, train a tiny STAMP (Δt = 0.1 learns in
 # 500 CPU steps where the spec's 0.01 does not), evaluate 20 episodes in 2 worker processes, write the report.

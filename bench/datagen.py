@@ -24,17 +24,17 @@ import sys
 if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
     sys.path.pop(0)
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import tempfile
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from datagen.collection import CollectConfig, collect, run_expert_episode  # noqa: E402
-from envs import make_env, suite_class  # noqa: E402
-from stamp_ms.pointcloud import depth_to_world_points, farthest_point_sample  # noqa: E402
+from datagen.collection import CollectConfig, collect, run_expert_episode
+from envs import make_env, suite_class
+from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.pointcloud import depth_to_world_points, farthest_point_sample
 
 
 def measure_floor(cfg: CollectConfig, steps: int) -> dict[str, float]:
@@ -131,8 +131,7 @@ def main() -> int:
               "per_worker_steps_per_s": worker, "all_workers_steps_per_s": total, "workers": args.workers,
               "per_worker_over_floor": ratio}
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_json_atomic(args.json, result)
     return 0
 
 

@@ -11,7 +11,6 @@ the first cloud. A benchmark, not a test.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.pointcloud import CropBox, make_cloud
 from stamp_ms.pointcloud.batched_sampling import batched_farthest_point_sample, coverage
 
@@ -60,8 +60,7 @@ def main() -> int:
         print(f"| {r['batch']} | {r['torch_clouds_per_s']:.1f} | {r['open3d_clouds_per_s']:.1f} | "
               f"{r['torch_clouds_per_s'] / r['open3d_clouds_per_s']:.2f} | {r['coverage_gap']:+.2%} |")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"device": args.device, "points": args.points, "num_points": args.num_points, "rows": rows}, indent=2))
+        write_json_atomic(args.json, {"device": args.device, "points": args.points, "num_points": args.num_points, "rows": rows})
     return 0
 
 

@@ -11,6 +11,8 @@ PY=.venv/bin/python
 if [ ! -x "$PY" ]; then make setup >"$OUT_DIR/setup.log" 2>&1 || { tail -50 "$OUT_DIR/setup.log"; exit 1; }; fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT_DIR/gpu.txt"
 $PY -c "import torch; assert torch.cuda.is_available(), 'no CUDA'; print('torch', torch.__version__, torch.cuda.get_device_name(0))" | tee -a "$OUT_DIR/gpu.txt" || exit 1
+# the tests marked gpu (skipped on CPU machines): CUDA FPS = Open3D, CUDA streaming = full-window recompute
+timeout 120 $PY -m pytest -q -m gpu tests 2>&1 | tail -5 | tee "$OUT_DIR/gpu_tests.log"
 # 0. ManiSkill on the GPU (issue #14): 256 GPU-simulated scenes with clouds, with and without the policy;
 #    batched torch FPS vs Open3D; a CUDA STAMP rollout evaluation of a tiny ManiSkill checkpoint (--sim gpu)
 timeout 150 $PY bench/maniskill.py --device cuda --gpu-envs 256 --envs 1 --steps 100 --json "$OUT_DIR/maniskill.json" 2>&1 \

@@ -13,7 +13,6 @@ Target: stamp_stream / flowpolicy <= 1.0 and dp3 / stamp_stream >= 5.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.models import make_config, make_policy
 from stamp_ms.models.streaming import StreamingPolicy
 
@@ -73,9 +73,9 @@ def main() -> int:
             stream = StreamingPolicy(policy, num_envs=1)
             stream.step(frame_of(window(cfg, args.num_points, -cfg.obs_horizon + 1, dev)))  # the episode's first frame (t = 0)
             frames = [frame_of(w) for w in inputs]
-            fn = lambda k, s=stream: s.step(frames[k])  # noqa: E731
+            fn = lambda k, s=stream: s.step(frames[k])
         else:
-            fn = lambda k, pol=policy: pol.predict_action(inputs[k])  # noqa: E731
+            fn = lambda k, pol=policy: pol.predict_action(inputs[k])
         with torch.inference_mode():
             ms = time_calls(fn, args.calls, args.warmup, args.device)
         results[name] = {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)), "nfe": policy.nfe,
@@ -90,8 +90,7 @@ def main() -> int:
     print(f"\nstamp_stream / flowpolicy = {s / f:.2f} (target <= 1.0: {'met' if s / f <= 1.0 else 'NOT met'}); "
           f"dp3 / stamp_stream = {d / s:.1f} (target >= 5: {'met' if d / s >= 5 else 'NOT met'})")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({**results, "preset": args.preset, "device": dev_name}, indent=2))
+        write_json_atomic(args.json, {**results, "preset": args.preset, "device": dev_name})
     return 0
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 from envs.batched import BatchedEnv, EpisodeStart, WorkerPoolEnv
 from envs.registry import suite_class
 from envs.vector_env import RolloutSpec
+from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.models import make_config, make_policy
 from stamp_ms.rollout import PolicyAgent
 
@@ -131,8 +131,7 @@ def main() -> int:
     for r in rows:
         print(f"| {r['backend']} | {r['envs']} | {r['sim']:.1f} | {r['clouds']:.1f} | {r['policy']:.1f} |")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"task": args.task, "steps": args.steps, "num_points": obs_cfg.num_points, "rows": rows}, indent=2))
+        write_json_atomic(args.json, {"task": args.task, "steps": args.steps, "num_points": obs_cfg.num_points, "rows": rows})
     return 0
 
 

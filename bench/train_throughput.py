@@ -13,7 +13,6 @@ Target: STAMP's step time within 1.5x FlowPolicy's.
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import sys
 import tempfile
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.models import make_config
 from train.trainer import TrainConfig, Trainer
@@ -93,8 +93,7 @@ def main() -> int:
               f"{r['samples_per_s']:>11.1f}{r['peak_mem_mib']:>10.0f}")
     print(f"\nstamp / flowpolicy step time = {ratio:.2f} (target <= 1.5: {'met' if ratio <= 1.5 else 'NOT met'})")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"rows": rows, "stamp_over_flowpolicy": ratio, "args": vars(args) | {"json": str(args.json)}}, indent=2))
+        write_json_atomic(args.json, {"rows": rows, "stamp_over_flowpolicy": ratio, "args": vars(args) | {"json": str(args.json)}})
     return 0
 
 

@@ -19,8 +19,8 @@ import sys
 if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
     sys.path.pop(0)
 
-import argparse  # noqa: E402
-import shlex  # noqa: E402
+import argparse
+import shlex
 from pathlib import Path
 
 from tqdm import tqdm

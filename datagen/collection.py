@@ -270,7 +270,9 @@ def existing_attempts(out: Path, settings: dict[str, Any]) -> dict[int, bool]:
             raise DatasetError(
                 f"{out} already exists and was made with other settings:\n  "
                 + "\n  ".join(diffs)
-                + "\nIt was left untouched. Choose another --out, or delete the file to re-collect."
+                + "\nIt was left untouched. Pass the settings it was made with to extend it (a MetaWorld file "
+                "made before the table-free default crop: --obs-preset with-table), choose another --out, "
+                "or delete the file to re-collect."
             )
         done = {int(f[f"data/{k}"].attrs["attempt"]): True for k in demo_keys(f)}
         for j in json.loads(f["data"].attrs.get("attempts_failed", "[]")):

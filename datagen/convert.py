@@ -3,6 +3,7 @@
   python datagen/convert.py --from dp3-zarr metaworld_assembly_expert.zarr --out data/assembly.h5 --suite metaworld --task assembly
   python datagen/convert.py --from maniskill demos/PickCube-v1/motionplanning/trajectory.h5 --out data/maniskill/pick.h5
   python datagen/convert.py --to maniskill data/maniskill/PickCube-v1.h5 --out exported/PickCube-v1
+  python datagen/convert.py --to lerobot data/metaworld/assembly.h5 --out exported/assembly-lerobot
 
 dp3-zarr: DP3 / FlowPolicy's zarr stores: data/point_cloud (T, N, 3 or 6: xyz[+rgb 0..255]),
 data/state (T, D_s), data/action (T, D_a), optional data/full_state, meta/episode_ends (E,).
@@ -17,6 +18,11 @@ the trajectory's, so the demos replay (datagen/inspect.py --replay K).
 plus final_state; each step's success, terminated and truncated from stepping ManiSkill from the stored
 state), for `python -m mani_skill.trajectory.replay_trajectory --traj-path OUT.h5 --use-env-states`
 and ManiSkill's dataset loaders.
+
+--to lerobot: any of our datasets as a LeRobot v3.0 dataset folder OUT (meta/info.json, stats.json,
+tasks.parquet, episodes/; data/ parquet files with action, observation.state, observation.point_cloud,
+...; no videos), at the suite's control rate (metaworld 80, adroit 100, maniskill 20 fps; --fps to set
+it). OUT must not exist. docs/interop.md shows how to read it.
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ import numpy as np  # noqa: E402
 
 from datagen.collection import provenance  # noqa: E402
 from datagen.obs_options import add_observation_arguments, obs_config_from_args  # noqa: E402
-from stamp_ms.cli import fraction, run_main  # noqa: E402
+from stamp_ms.cli import fraction, positive_int, run_main  # noqa: E402
 from stamp_ms.data.hdf5_format import Episode, write_dataset  # noqa: E402
 from stamp_ms.errors import DatasetError, StampError  # noqa: E402
 
@@ -107,11 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=Path, help="input store or file")
     way = p.add_mutually_exclusive_group(required=True)
     way.add_argument("--from", dest="fmt", choices=["dp3-zarr", "maniskill"], help="import from this format")
-    way.add_argument("--to", choices=["maniskill"], help="export one of our datasets to this format")
+    way.add_argument("--to", choices=["maniskill", "lerobot"], help="export one of our datasets to this format")
     p.add_argument("--out", type=Path, required=True,
-                   help="output .h5 (must not exist); --to maniskill: OUT.h5 and OUT.json are written (neither may exist)")
+                   help="output .h5 (must not exist); --to maniskill: OUT.h5 and OUT.json are written (neither may exist); "
+                        "--to lerobot: the dataset folder (must not exist)")
     p.add_argument("--suite", default="metaworld", help="dp3-zarr: suite the demos come from (for evaluation)")
     p.add_argument("--task", help="task name (dp3-zarr: default from the input's file name; maniskill: default the .json's env_id)")
+    p.add_argument("--fps", type=positive_int, help="--to lerobot: frames per second (default: the suite's control rate)")
     p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
     add_observation_arguments(p.add_argument_group("observation (--from maniskill; defaults as datagen/collect.py --suite maniskill)"))
     return p
@@ -144,6 +152,11 @@ def main() -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.fmt == "dp3-zarr":
         return import_dp3_zarr(args)
+    if args.to == "lerobot":
+        from datagen.lerobot_export import export_lerobot  # pyarrow: only for this way
+
+        export_lerobot(args.input, args.out, args.fps)
+        return 0
     from datagen import maniskill_trajectory  # h5py + the adapter: only for ManiSkill files
 
     if args.to:

@@ -13,15 +13,15 @@ import sys
 if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
     sys.path.pop(0)
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from stamp_ms.cli import run_main  # noqa: E402
-from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset, read_array  # noqa: E402
-from stamp_ms.errors import DatasetError  # noqa: E402
+from stamp_ms.cli import run_main
+from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset, read_array
+from stamp_ms.errors import DatasetError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,10 +10,14 @@ from stamp_ms.errors import StampError
 
 
 def add_observation_arguments(g: argparse._ActionsContainer) -> None:
-    """--camera, --width, --height, --num-points, --crop-low/--crop-high, --rgb, --remove-outliers (defaults: the suite's)."""
+    """--obs-preset, then --camera, --width, --height, --num-points, --crop-low/--crop-high, --rgb, --remove-outliers
+    over it (defaults: the suite's)."""
+    g.add_argument("--obs-preset",
+                   help="named observation settings to start from (default: the suite's default), or metaworld's "
+                        "with-table (the previous default: 128 x 128, the table top kept); the options below override it")
     g.add_argument("--camera", help="camera name (defaults: metaworld corner2, maniskill workspace, adroit fixed)")
-    g.add_argument("--width", type=positive_int, help="depth image width (default 128)")
-    g.add_argument("--height", type=positive_int, help="depth image height (default 128)")
+    g.add_argument("--width", type=positive_int, help="depth image width (default 256 metaworld, 128 others)")
+    g.add_argument("--height", type=positive_int, help="depth image height (default 256 metaworld, 128 others)")
     g.add_argument("--num-points", type=positive_int, help="points per cloud after farthest-point sampling (default 1024)")
     g.add_argument("--crop-low", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box low corner, world frame (m)")
     g.add_argument("--crop-high", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box high corner, world frame (m)")
@@ -22,9 +26,15 @@ def add_observation_arguments(g: argparse._ActionsContainer) -> None:
                    help="drop stray points with Open3D's statistical outlier removal (20 neighbours, 2 std) before sampling")
 
 
-def obs_config_from_args(suite: str, args: argparse.Namespace, task: str | None = None) -> ObsConfig:
-    """The suite's default observation for `task`, with what the command line set."""
-    d = suite_class(suite).default_obs_config(task)
+def obs_config_from_args(suite: str, args: argparse.Namespace, task: str | None = None,
+                         base: ObsConfig | None = None) -> ObsConfig:
+    """What the command line set, over --obs-preset's settings when it names one, else over `base` (reclouding:
+    the input file's own), else over the suite's default for `task`."""
+    presets = suite_class(suite).obs_presets(task)
+    preset = args.obs_preset
+    if preset is not None and preset not in presets:
+        raise StampError(f"--obs-preset {preset!r} is not one of {suite}'s: {', '.join(presets)}")
+    d = presets[preset] if preset is not None else base or presets["default"]
     overrides = {
         "camera": args.camera,
         "width": args.width,

@@ -20,16 +20,16 @@ _notices = farama_notifications.notifications.get("gymnasium_robotics", {})
 for _version in [v for v, msg in _notices.items() if "reward functions were updated in v1.2.1" in msg]:
     del _notices[_version]
 
-import gymnasium as gym  # noqa: E402
-import gymnasium_robotics  # noqa: E402
-import numpy as np  # noqa: E402
+import gymnasium as gym
+import gymnasium_robotics
+import numpy as np
 
-from envs.adroit_expert import DapgPolicy, weights_file, weights_location  # noqa: E402
-from envs.base import ObsConfig, StepResult  # noqa: E402
-from envs.mujoco_env import MujocoPointCloudEnv  # noqa: E402
-from envs.mujoco_camera import MujocoDepthCamera  # noqa: E402
-from envs.registry import register_suite  # noqa: E402
-from stamp_ms.errors import StampError  # noqa: E402
+from envs.adroit_expert import DapgPolicy, weights_file, weights_location
+from envs.base import ObsConfig, StepResult
+from envs.mujoco_env import MujocoPointCloudEnv
+from envs.mujoco_camera import MujocoDepthCamera
+from envs.registry import register_suite
+from stamp_ms.errors import StampError
 
 gym.register_envs(gymnasium_robotics)
 

@@ -111,6 +111,11 @@ class PointCloudEnv(abc.ABC):
         """The documented default camera, resolution and workspace crop of this suite (for `task`)."""
 
     @classmethod
+    def obs_presets(cls, task: str | None = None) -> dict[str, ObsConfig]:
+        """Named observation settings (`--obs-preset`); "default" is `default_obs_config`."""
+        return {"default": cls.default_obs_config(task)}
+
+    @classmethod
     def default_max_steps(cls, task: str) -> int:
         """Steps per episode: fixed-length collection for per-step experts, the rollout budget for evaluation."""
         return 200
@@ -172,6 +177,12 @@ class PointCloudEnv(abc.ABC):
 
     @abc.abstractmethod
     def set_sim_state(self, state: np.ndarray) -> None: ...
+
+    def observe_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """The observation of a stored state, rendered without stepping (`datagen/recloud.py`): call it for an
+        episode's states in order, after `reset_to` of that episode. Suites that cannot do so keep this refusal."""
+        raise StampError(f"the {self.suite} adapter cannot render a stored simulator state, so its datasets cannot "
+                         "be reclouded; collect the dataset again with the new observation options")
 
     @abc.abstractmethod
     def camera_pose(self) -> CameraPose: ...

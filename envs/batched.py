@@ -142,7 +142,7 @@ class WorkerPoolEnv(BatchedEnv):
         """Terminate every worker (the pipes of a pool with a dead member are not reusable) and start afresh."""
         try:
             self._vec.close(terminate=True)
-        except Exception:  # noqa: BLE001 - a pool with a dead worker can fail to close in assorted ways; it is discarded
+        except Exception:  # a pool with a dead worker can fail to close in assorted ways; it is discarded
             pass
         self.restarts += 1
         self._vec = self._start()

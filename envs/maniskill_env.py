@@ -22,17 +22,17 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import mani_skill  # noqa: E402
-import mani_skill.envs  # noqa: E402,F401  (registers the task ids)
-from mani_skill.utils import sapien_utils  # noqa: E402
-from mani_skill.utils.logging_utils import logger as _maniskill_logger  # noqa: E402
-from mani_skill.utils.registration import REGISTERED_ENVS  # noqa: E402
-from mani_skill.utils.structs import Actor, Link  # noqa: E402
+import mani_skill
+import mani_skill.envs  # noqa: F401  (registers the task ids)
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.logging_utils import logger as _maniskill_logger
+from mani_skill.utils.registration import REGISTERED_ENVS
+from mani_skill.utils.structs import Actor, Link
 
-from envs.base import ExpertFailed, ObsConfig, PointCloudEnv, StepCallback, StepResult  # noqa: E402
-from envs.registry import register_suite  # noqa: E402
-from stamp_ms.errors import StampError  # noqa: E402
-from stamp_ms.pointcloud import CameraPose, CropBox, make_cloud  # noqa: E402
+from envs.base import ExpertFailed, ObsConfig, PointCloudEnv, StepCallback, StepResult
+from envs.registry import register_suite
+from stamp_ms.errors import StampError
+from stamp_ms.pointcloud import CameraPose, CropBox, make_cloud
 
 # Without CUDA ManiSkill warns on every env that it renders on the CPU: that is this suite's normal case.
 _maniskill_logger.addFilter(lambda record: "CUDA device was not found" not in record.getMessage())

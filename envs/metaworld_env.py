@@ -31,11 +31,19 @@ from envs.registry import register_suite
 warnings.filterwarnings("ignore", message=".*Box observation space maximum and minimum values are equal.*")
 warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high.*")
 
-# The table top is z = 0; the robot stands at y < 0.2 and the floor far below.
-# This box keeps the table surface under the workspace, the objects and the gripper,
-# and drops the floor, the robot's base and the walls behind.
-METAWORLD_CROP_LOW = (-0.65, 0.25, -0.02)
-METAWORLD_CROP_HIGH = (0.65, 1.05, 0.70)
+# The default box keeps what moves: the objects, the gripper and the arm above the table. It drops the
+# table top (z = 0; 0.05 on the tables with a hole of hand-insert and sweep-into) and the 12 cm rim walls
+# along its edges (inner faces at x = +-0.68, y = 0.22 and 0.98), as DP3 drops "static background elements
+# like tables and floors". Objects lose a few pixels where they touch a wall (coffee machine ~13%, at the
+# back wall). With the table gone, 128 x 128 leaves 350-1000 pixels in the box, fewer than 1,024 points,
+# so the default image is 256 x 256 (1,400-4,000 pixels). docs/metaworld-crop.md measures both boxes.
+METAWORLD_CROP_LOW = (-0.675, 0.225, 0.003)
+METAWORLD_CROP_HIGH = (0.675, 0.978, 0.70)
+RAISED_TABLE_TOP = {"hand-insert-v3": 0.05, "sweep-into-v3": 0.05}
+METAWORLD_IMAGE_SIZE = 256
+# The previous default, kept as `--obs-preset with-table`: the table top under the workspace stays in.
+WITH_TABLE_CROP_LOW = (-0.65, 0.25, -0.02)
+WITH_TABLE_CROP_HIGH = (0.65, 1.05, 0.70)
 
 
 @register_suite("metaworld")
@@ -60,7 +68,15 @@ class MetaWorldEnv(MujocoPointCloudEnv):
 
     @classmethod
     def default_obs_config(cls, task: str | None = None) -> ObsConfig:
-        return ObsConfig(camera="corner2", crop_low=METAWORLD_CROP_LOW, crop_high=METAWORLD_CROP_HIGH)
+        x, y, z = METAWORLD_CROP_LOW
+        z += RAISED_TABLE_TOP.get(cls.canonical_task(task) if task else "", 0.0)
+        return ObsConfig(camera="corner2", width=METAWORLD_IMAGE_SIZE, height=METAWORLD_IMAGE_SIZE,
+                         crop_low=(x, y, z), crop_high=METAWORLD_CROP_HIGH)
+
+    @classmethod
+    def obs_presets(cls, task: str | None = None) -> dict[str, ObsConfig]:
+        with_table = ObsConfig(camera="corner2", crop_low=WITH_TABLE_CROP_LOW, crop_high=WITH_TABLE_CROP_HIGH)
+        return {**super().obs_presets(task), "with-table": with_table}
 
     @property
     def expert_name(self) -> str:
@@ -105,6 +121,14 @@ class MetaWorldEnv(MujocoPointCloudEnv):
     def step(self, action: np.ndarray) -> StepResult:
         state_obs, reward, _terminated, _truncated, info = self._env.step(np.asarray(action, dtype=np.float64))
         return StepResult(self._observe(state_obs), float(reward), bool(info.get("success", 0.0)), info)
+
+    def observe_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Restore `state` and observe it as a step would (`datagen/recloud.py`): the step ends with mj_forward, and
+        its observation vector is clipped to `sawyer_observation_space`. The frame stack holds the previous call's
+        state, hence the order: an episode's states one after another, after `reset_to`."""
+        self.set_sim_state(state)
+        space = self._sim.sawyer_observation_space
+        return self._observe(np.clip(self._sim._get_obs(), space.low, space.high, dtype=np.float64))
 
     def expert_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.clip(self._expert.get_action(self._last_state_obs), -1.0, 1.0).astype(np.float32)

@@ -36,6 +36,15 @@ class MujocoPointCloudEnv(PointCloudEnv):
         """The uncropped back-projected cloud of the current state and each point's geom id (-1: none)."""
         return self._camera.labelled_points(self._sim.data)
 
+    def cloud_bodies(self, cloud: np.ndarray) -> np.ndarray:
+        """The MuJoCo body id each point of `cloud` (an observation of the current state) lies on; -1: a pixel
+        without a geom (a goal marker), -2: not a pixel of this state. Each sampled point is one camera pixel,
+        so it is matched exactly to that pixel's segmentation label."""
+        pts, geom = self.world_points()
+        body = np.where(geom >= 0, self._sim.model.geom_bodyid[np.maximum(geom, 0)], -1)
+        label = {p.tobytes(): b for p, b in zip(pts.astype(np.float32), body)}
+        return np.array([label.get(p.tobytes(), -2) for p in np.asarray(cloud, dtype=np.float32)])
+
     @property
     def mj_model(self) -> mujoco.MjModel:
         return self._sim.model

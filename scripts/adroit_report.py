@@ -14,7 +14,6 @@ prints is the one in docs/adroit.md.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ import numpy as np
 
 from envs import make_env, suite_class
 from envs.seeding import episode_seed
+from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.pointcloud.figures import plot_clouds
 
 HAND_BODIES = ("forearm", "wrist", "palm")  # and every finger link (ff/mf/rf/lf/th prefixes)
@@ -31,16 +31,11 @@ OBJECT_BODIES = {"door": ("frame", "door", "latch"), "hammer": ("Object", "nail_
 
 
 def point_groups(env, cloud: np.ndarray, task: str) -> dict[str, int]:
-    """How many of `cloud`'s points lie on the hand, on the objects, or elsewhere: each sampled point is one
-    camera pixel, so it is matched exactly to that pixel's segmentation label."""
-    pts, geom = env.world_points()
-    m = env.mj_model
-    body = np.where(geom >= 0, m.geom_bodyid[np.maximum(geom, 0)], -1)
-    label = {p.tobytes(): b for p, b in zip(pts.astype(np.float32), body)}
-    names = [m.body(b).name for b in range(m.nbody)]
+    """How many of `cloud`'s points lie on the hand, on the objects, or elsewhere."""
+    names = [env.mj_model.body(b).name for b in range(env.mj_model.nbody)]
     hand_ids = {b for b, n in enumerate(names) if n in HAND_BODIES or n.startswith(("ff", "mf", "rf", "lf", "th"))}
     obj_ids = {names.index(n) for n in OBJECT_BODIES[task]}
-    seen = [label.get(p.tobytes(), -2) for p in cloud.astype(np.float32)]
+    seen = env.cloud_bodies(cloud).tolist()
     hand = sum(b in hand_ids for b in seen)
     obj = sum(b in obj_ids for b in seen)
     return {"hand": hand, "object": obj, "other": len(seen) - hand - obj}
@@ -105,8 +100,7 @@ def main() -> int:
               f"{row['points_object']:.0f} / {row['num_points']} | {row['points_other']:.0f} | {row['steps_per_s']:.0f} | {row['sim_only_steps_per_s']:.0f} |",
               flush=True)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=2))
+        write_json_atomic(args.json, rows)
     if args.picture:
         plot_clouds(clouds, [f"adroit/{t} (t = 50)" for t in args.tasks], args.picture, elev=35.0, azim=-100.0)
         print(f"wrote {args.picture}")

@@ -13,7 +13,6 @@ table it prints is the one in docs/maniskill.md.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ import numpy as np
 from envs import ObsConfig, make_env, suite_class
 from envs.base import ExpertFailed
 from envs.seeding import episode_seed
+from stamp_ms.atomic_files import write_json_atomic
 
 
 def raw_object_pixels(task: str, camera: str) -> int:
@@ -95,8 +95,7 @@ def main() -> int:
         print(f"{task:<22}{row['success']:>5}/{row['tried']:<3}{row['points_on_objects']:>9.0f}{row['points_on_robot']:>10.0f}"
               f"{row['object_pixels_base_camera']:>16}{row['object_pixels_workspace']:>13}{row['env_steps_per_s']:>9.1f}", flush=True)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=2))
+        write_json_atomic(args.json, rows)
     if args.picture and clouds:  # the first four tasks with a cloud, one panel each
         from stamp_ms.pointcloud.figures import plot_clouds
 

@@ -138,7 +138,7 @@ def render() -> str:
     train = TrainConfig(data="", out="")
     rows = ["| setting | `dp3` | DP3 | `flowpolicy` | FlowPolicy | `stamp` |", "| --- | --- | --- | --- | --- | --- |"]
     for name, (dp3_value, dp3_file, fp_value, fp_file) in REFERENCE.items():
-        ref = lambda value, file: f"{value}; `{file}`" if file else "–"  # noqa: E731
+        ref = lambda value, file: f"{value}; `{file}`" if file else "–"
         fp = ref(dp3_value if fp_value == SAME else fp_value, fp_file)
         label = LABELS.get(name, f"`{name}`")
         rows.append(f"| {label} | {ours(configs['dp3'], train, name)} | {ref(dp3_value, dp3_file)} | "

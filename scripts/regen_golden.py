@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests package, which holds the definition
 
-from tests.stamp_ms.models.golden import ARTIFACT, all_golden_numbers  # noqa: E402
+from tests.stamp_ms.models.golden import ARTIFACT, all_golden_numbers
 
 
 def main() -> int:

@@ -13,9 +13,12 @@ import errno
 import json
 import os
 import re
+import shutil
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
+
+from stamp_ms.errors import StampError
 
 
 def _pid_alive(pid: int) -> bool:
@@ -29,7 +32,8 @@ def _pid_alive(pid: int) -> bool:
 
 
 def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
-    """Remove the temporary siblings of `path` left by killed writers (their PID is gone); returns them."""
+    """Remove the temporary siblings (files or folders) of `path` left by killed writers (their PID is gone);
+    returns them."""
     path = Path(path)
     pattern = re.compile(rf"^\.tmp-(\d+)-{re.escape(path.name)}$")
     removed = []
@@ -37,7 +41,10 @@ def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
         for p in path.parent.glob(f".tmp-*-{path.name}"):
             m = pattern.match(p.name)
             if m and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
-                p.unlink(missing_ok=True)
+                if p.is_dir():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    p.unlink(missing_ok=True)
                 removed.append(p)
     return removed
 
@@ -78,3 +85,21 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
     return write_text_atomic(path, json.dumps(obj, indent=2))
+
+
+@contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling folder; on success it becomes `path` (which must not exist), on an error it
+    is removed. Folders left by killed writers are swept first."""
+    path = Path(path)
+    sweep_stale_temps(path)
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        yield tmp
+        if path.exists():  # made by someone else while we wrote: theirs stays
+            raise StampError(f"{path} appeared while it was being written; it was left untouched and our copy discarded.")
+        os.rename(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
 PANELS = (("train/loss", "training loss", True), ("eval/val_action_mse", "held-out action MSE (EMA)", True),
           ("eval/success_rate", "rollout success rate (EMA)", False))

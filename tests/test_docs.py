@@ -29,3 +29,42 @@ def test_readme_option_tables_name_real_options():
         parser = importlib.import_module(module).build_parser()
         known = {s for a in parser._actions for s in a.option_strings}
         assert named and named <= known, (title, sorted(named - known))
+
+
+def test_interop_examples_run(reach_dataset, tmp_path, capsys):
+    """docs/interop.md: its convert.py commands name real options, and they and its Python examples run on a real
+    collected file (the LeRobot and robomimic ones only where those are installed: not beside our pins)."""
+    import importlib.util
+    import shlex
+
+    from datagen import convert
+    from tests.conftest import run_cli
+    from tests.datagen.test_convert import write_dp3_zarr
+
+    doc = (Path(REPO) / "docs" / "interop.md").read_text()
+    src, _ = reach_dataset
+    write_dp3_zarr(tmp_path / "dp3.zarr")
+    paths = {"data/metaworld/assembly.h5": src, "exported/assembly-lerobot": tmp_path / "lerobot",
+             "metaworld_assembly_expert.zarr": tmp_path / "dp3.zarr", "data/assembly.h5": tmp_path / "dp3.h5"}
+    commands = [shlex.split(line)[2:] for block in re.findall(r"```bash\n(.*?)```", doc, re.S)
+                for line in block.splitlines() if line.startswith("python datagen/convert.py")]
+    assert len(commands) == 4
+    for args in commands:
+        convert.build_parser().parse_args(args)  # exits on an option that does not exist
+        if {"lerobot", "dp3-zarr"} & set(args):
+            r = run_cli("convert", *[str(paths.get(a, a)) for a in args])
+            assert r.returncode == 0, r.stderr
+    ran = 0
+    for code in re.findall(r"```python\n(.*?)```", doc, re.S):
+        needs = re.findall(r"^(?:from|import) (lerobot|robomimic)\b", code, re.M)
+        if any(importlib.util.find_spec(m) is None for m in needs):
+            continue
+        for placeholder, path in paths.items():
+            code = code.replace(placeholder, str(path))
+        exec(code, {})
+        ran += 1
+    assert ran >= 3
+    out = capsys.readouterr().out
+    assert "demo_0: 100 steps of 1024 points; 2 training demos" in out
+    assert "80 fps; 2 episodes; cloud mean per coordinate" in out
+    assert "episodes end at [10, 25]" in out

@@ -21,15 +21,15 @@ import sys
 if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
     sys.path.pop(0)  # keep train/ from shadowing installed packages
 
-import argparse  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+from pathlib import Path
 
-from stamp_ms.atomic_files import write_failure, write_json_atomic  # noqa: E402
-from stamp_ms.cli import positive_int, require_device, run_main  # noqa: E402
-from stamp_ms.errors import StampError  # noqa: E402
-from stamp_ms.rollout import EvaluationAborted  # noqa: E402
-from train.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit  # noqa: E402
-from train.trainer import policy_from_checkpoint  # noqa: E402
+from stamp_ms.atomic_files import write_failure, write_json_atomic
+from stamp_ms.cli import positive_int, require_device, run_main
+from stamp_ms.errors import StampError
+from stamp_ms.rollout import EvaluationAborted
+from train.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit
+from train.trainer import policy_from_checkpoint
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,18 +24,18 @@ import sys
 if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
     sys.path.pop(0)  # keep train/ from shadowing installed packages
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+from pathlib import Path
 
-from stamp_ms.atomic_files import write_failure, write_json_atomic  # noqa: E402
-from stamp_ms.cli import positive_int, require_device, run_main  # noqa: E402
-from stamp_ms.data import read_info  # noqa: E402
-from stamp_ms.errors import StampError  # noqa: E402
-from stamp_ms.models import POLICIES, UNET_PRESETS, PolicyConfig, make_config  # noqa: E402
-from stamp_ms.output_lock import exclusive_output  # noqa: E402
-from train.evaluation import RolloutEvaluator, format_table, rollout_spec  # noqa: E402
-from train.trainer import TrainConfig, Trainer, checkpoint_dataset  # noqa: E402
+from stamp_ms.atomic_files import write_failure, write_json_atomic
+from stamp_ms.cli import positive_int, require_device, run_main
+from stamp_ms.data import read_info
+from stamp_ms.errors import StampError
+from stamp_ms.models import POLICIES, UNET_PRESETS, PolicyConfig, make_config
+from stamp_ms.output_lock import exclusive_output
+from train.evaluation import RolloutEvaluator, format_table, rollout_spec
+from train.trainer import TrainConfig, Trainer, checkpoint_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--save-every", type=positive_int, default=1000, help="steps between latest.pt writes")
     p.add_argument("--eval-every", type=int, default=200, help="epochs between evaluations (0: only at the end)")
+    p.add_argument("--wandb", action="store_true", help="also log the scalars to Weights & Biases (pip install 'stamp-ms[wandb]'; "
+                   "WANDB_MODE=offline logs without an account)")
+    p.add_argument("--wandb-project", default="stamp-ms", help="W&B project (with --wandb)")
     r = p.add_argument_group("rollout evaluation (DP3 / FlowPolicy protocol)")
     r.add_argument("--rollout-episodes", type=int, help="episodes per evaluation (default 20 where the dataset says how to rebuild "
                    "its environment, as collect.py's files do; 0: held-out action error only)")
@@ -114,7 +117,7 @@ def main() -> int:
     tcfg = TrainConfig(data=str(args.data), out=str(args.out), epochs=args.epochs, steps=args.steps, batch_size=args.batch_size,
                        stretch=args.stretch, lr=args.lr, warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, bf16=args.bf16,
                        seed=args.seed, device=args.device, num_workers=args.workers, save_every=args.save_every,
-                       eval_every=args.eval_every)
+                       eval_every=args.eval_every, wandb_project=args.wandb_project if args.wandb else None)
     if int(os.environ.get("RANK", 0)) == 0:  # one writer per --out: a second training into it refuses at once
         with exclusive_output(args.out, "a training run"):
             return train(args, tcfg, pcfg)

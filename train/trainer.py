@@ -61,6 +61,7 @@ class TrainConfig:
     save_every: int = 1000  # steps between latest.pt writes (and at every epoch end)
     eval_every: int = 200  # epochs between evaluations
     log_every: int = 10  # steps between scalar logs
+    wandb_project: str | None = None  # mirror the scalars to this W&B project; None: no W&B (never imported)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -144,6 +145,7 @@ class Trainer:
         self.rollout_hook = rollout_hook
         self.out = Path(tcfg.out)
         self._writer = None
+        self._wandb = None  # train.wandb_run.WandbRun, opened at the first log line when tcfg.wandb_project is set
         self._saved: dict[str, int] = {}  # checkpoint name -> the step it holds on disk (known to this process)
         self._purge_step: int | None = None  # set on resume: TensorBoard hides events from there on
 
@@ -255,6 +257,12 @@ class Trainer:
                 self._writer = SummaryWriter(str(self.out / "tb"), purge_step=self._purge_step)
             for k, v in scalars.items():
                 self._writer.add_scalar(k, v, self.state.step)  # TensorBoard's writer thread reports a failed write here
+            if self.tcfg.wandb_project:
+                if self._wandb is None:
+                    from train.wandb_run import WandbRun
+
+                    self._wandb = WandbRun(self.tcfg.wandb_project, self.out, {"train": self.tcfg.to_dict(), "policy": self.pcfg.to_dict()})
+                self._wandb.log(scalars, self.state.step)
             with open(log, "a") as fh:
                 fh.write(json.dumps({"step": self.state.step, "epoch": self.state.epoch, **scalars}) + "\n")
         except OSError as e:
@@ -326,6 +334,8 @@ class Trainer:
             self.save("latest.pt")
         if self._writer is not None:
             self._writer.close()
+        if self._wandb is not None:
+            self._wandb.close()
         return st
 
     def _diverged(self, loss: float, gnorm: float) -> str:

@@ -4,7 +4,8 @@ STAMP encodes T_o = 8 frames per window; consecutive windows share 7 of them.
 A stretch of L consecutive windows needs only L + T_o - 1 distinct frames, so
 each item carries its frames once plus `frame_index` (L, T_o) into them; the
 policy encodes every frame once per batch. Windows, padding and values are
-exactly those of `WindowDataset` (tested).
+exactly those of `WindowDataset`, each window once per epoch (tested). A
+stretch of 1 is DP3's i.i.d. windows; docs/stretch-study.md compares lengths.
 
 `EpochBatches` fixes the order: epoch e's permutation comes from (seed, e),
 every global batch holds `stretches_per_batch` stretches and each DDP rank
@@ -31,10 +32,9 @@ class StretchDataset(WindowDataset):
         if stretch < 1:
             raise ValueError(f"stretch must be >= 1, got {stretch}")
         self.stretch = stretch
-        self.stretches = []
-        for d, n in enumerate(self.lengths):
-            L = min(stretch, n)
-            self.stretches += [(d, min(s, n - L), L) for s in range(0, n, L)]
+        # Cut each episode into stretches of `stretch` windows; the last one is shorter, so that an epoch
+        # holds every window exactly once (a full-length last stretch would repeat the overlap).
+        self.stretches = [(d, s, min(stretch, n - s)) for d, n in enumerate(self.lengths) for s in range(0, n, stretch)]
 
     def __len__(self) -> int:
         return len(self.stretches)

@@ -63,7 +63,7 @@ class PyramidLevel(nn.Module):
     def forward(self, m: torch.Tensor) -> torch.Tensor:
         B, L, D = m.shape
         a, b, c = m[:, :-2], m[:, 1:-1], m[:, 2:]  # (B, L-2, D) each
-        flat = lambda x: x.reshape(B * (L - 2), 1, D)  # noqa: E731  one window per row
+        flat = lambda x: x.reshape(B * (L - 2), 1, D)  # one window per row
         if self.variant == "algorithm1":
             m_hat = self.couple(flat(b), flat(a))
             out = self.abstract(flat(c), m_hat)

@@ -120,7 +120,7 @@ class StreamingPolicy:
         if self.banks is None:
             raise ValueError("act() before observe(): stream the episode's first frame first")
         p = self.policy
-        sel = (lambda x: x) if env_ids is None else (lambda x: x[env_ids])  # noqa: E731
+        sel = (lambda x: x) if env_ids is None else (lambda x: x[env_ids])
         if self.relative:
             tokens = p.encoder.tokens(sel(self.banks[0]), window_position(sel(self.steps)))
             cond = p.condition_from_tokens(tokens, past)

@@ -45,7 +45,7 @@ class ConditionalUnet1D(nn.Module):
         cond_dim = time_embed_dim + global_cond_dim
         dims = [action_dim, *down_dims]
         pairs = list(zip(dims[:-1], dims[1:]))
-        block = lambda i, o: FiLMResidualBlock(i, o, cond_dim, kernel, groups)  # noqa: E731
+        block = lambda i, o: FiLMResidualBlock(i, o, cond_dim, kernel, groups)
 
         self.down = nn.ModuleList()
         for k, (c_in, c_out) in enumerate(pairs):

@@ -100,6 +100,8 @@ def test_bad_arguments_fail_clearly(tmp_path):
     assert r.returncode == 2 and ".h5" in r.stderr
     r = run_cli("collect", "--task", "reach", "--episodes", "1", "--crop-low", "0", "0", "5", "--crop-high", "1", "1", "1", "--out", tmp_path / "x.h5")
     assert r.returncode == 2 and "crop box" in r.stderr
+    r = run_cli("collect", "--task", "reach", "--episodes", "1", "--obs-preset", "tabletop", "--out", tmp_path / "x.h5")
+    assert r.returncode == 2 and "'tabletop' is not one of metaworld's: default, with-table" in r.stderr
     assert not any(p.suffix == ".h5" for p in tmp_path.iterdir())
 
 

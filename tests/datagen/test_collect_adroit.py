@@ -14,6 +14,8 @@ from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
 from tests.conftest import ADROIT_ARGS, assert_same_demos, kill_collection, run_cli
 
+pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
+
 
 def test_expert_demos_are_stored(adroit_dataset):
     out, r = adroit_dataset

@@ -4,10 +4,13 @@ import json
 
 import h5py
 import numpy as np
+import pytest
 
 from datagen.collection import CollectConfig, PartsDir
 from stamp_ms.data import read_info
 from tests.conftest import MANISKILL_ARGS, assert_same_demos, kill_collection, run_cli
+
+pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
 
 def test_motion_planned_demos_are_stored(maniskill_dataset):

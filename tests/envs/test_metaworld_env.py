@@ -74,6 +74,7 @@ def test_seed_determines_variation(pick_place):
     assert np.array_equal(a, c) and not np.array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_all_50_tasks_give_clouds():
     names = MetaWorldEnv.task_names()
     assert len(names) == 50
@@ -99,3 +100,21 @@ def test_unknown_camera_is_a_clear_error():
     cfg = replace(MetaWorldEnv.default_obs_config(), camera="nope")
     with pytest.raises(StampError, match="corner2"):
         make_env("metaworld", "reach", cfg)
+
+
+@pytest.mark.parametrize("task, objects", [("button-press", "buttonbox"), ("hand-insert", "obj")])
+def test_default_crop_drops_the_table_and_keeps_the_objects(task, objects):
+    """The default box keeps no point of the table top or its rim walls (z = 0, or 0.05 on the raised table
+    of hand-insert) but keeps the objects standing on it; `with-table` is the previous box, table included."""
+    presets = MetaWorldEnv.obs_presets(task)
+    for name, table_share in (("default", 0.0), ("with-table", 0.5)):
+        with make_env("metaworld", task, presets[name]) as env:
+            obs = env.reset(3)
+            bodies = env.cloud_bodies(obs["point_cloud"])
+            assert np.all(bodies >= -1), "every sampled point is a pixel of this state"
+            on = np.array([env.mj_model.body(b).name if b >= 0 else "no geom" for b in bodies])
+            table = np.isin(on, ["tablelink", "RetainingWall"]).mean()
+            assert (table == 0.0) if name == "default" else (table > table_share), (name, table)
+            assert np.any(on == objects), name
+            assert int(obs["num_padded"]) == 0, name
+    assert presets["with-table"].crop_low == (-0.65, 0.25, -0.02) and presets["with-table"].width == 128

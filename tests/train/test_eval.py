@@ -19,6 +19,8 @@ from tests.conftest import REPO
 from train.evaluation import RolloutEvaluator, eval_seeds, rollout_spec
 from train.trainer import TrainConfig, Trainer, load_checkpoint, policy_from_checkpoint
 
+pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
+
 
 def run_eval(*args):
     return subprocess.run([sys.executable, "train/eval.py", *map(str, args)], cwd=REPO, capture_output=True, text=True, timeout=600)

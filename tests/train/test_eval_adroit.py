@@ -9,6 +9,8 @@ import pytest
 from tests.conftest import REPO
 from tests.train.conftest import tiny_checkpoint
 
+pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
+
 
 @pytest.fixture(scope="module")
 def adroit_checkpoint(adroit_dataset, tmp_path_factory):

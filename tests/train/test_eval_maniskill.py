@@ -12,6 +12,8 @@ from tests.train.conftest import tiny_checkpoint
 from train.evaluation import RolloutEvaluator, rollout_spec
 from train.trainer import policy_from_checkpoint
 
+pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
+
 
 @pytest.fixture(scope="module")
 def maniskill_checkpoint(maniskill_dataset, tmp_path_factory):

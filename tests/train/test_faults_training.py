@@ -26,6 +26,8 @@ from tests.conftest import REPO, run_cli
 from tests.datagen.test_faults_data import assert_clear, corrupt_chunk, damaged_copy, drop_array
 from train.trainer import TrainConfig, Trainer, load_checkpoint
 
+pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
+
 # small_dataset: one 100-step demo in mask/train; 32-window batches of 16-window stretches: 3 steps per epoch
 TINY = ("--preset", "tiny", "--batch-size", "32", "--eval-every", "0", "--rollout-episodes", "0", "--final-episodes", "0")
 

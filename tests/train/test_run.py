@@ -12,6 +12,8 @@ from stamp_ms.errors import StampError
 from tests.conftest import REPO
 from train.run import build_parser, policy_config
 
+pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
+
 
 def test_training_with_rollouts_writes_the_report(small_dataset, tmp_path):
     out = tmp_path / "run"
@@ -38,7 +40,7 @@ def test_training_with_rollouts_writes_the_report(small_dataset, tmp_path):
 def test_options_build_each_policys_own_preset():
     """Issue #9: flowpolicy trains as FlowPolicy (online teacher, no inpainting) unless STAMP's options are given,
     which the baselines refuse; every option the Makefile's demo passes still parses."""
-    parse = lambda *a: build_parser().parse_args(["--data", "x.h5", *a])  # noqa: E731
+    parse = lambda *a: build_parser().parse_args(["--data", "x.h5", *a])
     fp = policy_config(parse("--policy", "flowpolicy"))
     assert (fp.teacher, fp.inpaint_prob, fp.n_action_steps, fp.horizon_past) == ("online", 0.0, 3, 1)
     stamp = policy_config(parse("--teacher", "stopgrad", "--time-index", "window", "--n-act", "4"))

@@ -17,6 +17,8 @@ from stamp_ms.models import make_config, make_policy
 from tests.conftest import REPO
 from train.trainer import TrainConfig, Trainer, held_out_action_error, policy_from_checkpoint
 
+pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
+
 
 def trainer(data, out, policy="stamp", steps=20, batch=32, lr=1e-3, **kw):
     pcfg = make_config(policy, "tiny", **kw.pop("model", {}))
@@ -93,7 +95,7 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
     resumed.train(progress=False)
     for (n, a), b in zip(full.policy.state_dict().items(), resumed.policy.state_dict().values()):
         assert torch.equal(a, b), n
-    losses = lambda p: [json.loads(x)["train/loss"] for x in open(p / "metrics.jsonl") if "train/loss" in x]  # noqa: E731
+    losses = lambda p: [json.loads(x)["train/loss"] for x in open(p / "metrics.jsonl") if "train/loss" in x]
     assert losses(tmp_path / "full")[6:] == losses(tmp_path / "half")[6:12]
     # resuming with another model config is refused, naming the field
     with pytest.raises(StampError, match="use_gating: existing True vs requested False"):
@@ -104,7 +106,7 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
     assert torch.equal(policy.point_norm.high, full.policy.point_norm.high) and ck["format"] == 2
     ds = WindowDataset(small_dataset, WindowConfig(8, 4, 4), split="valid")
     b = window_batch(ds, range(8))
-    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    g = lambda: torch.Generator().manual_seed(3)
     assert torch.equal(policy.predict_action(b, generator=g()), full.ema.model.predict_action(b, generator=g()))
 
 
@@ -126,7 +128,7 @@ def test_ddp_with_two_gloo_processes_matches_one_process(small_dataset, tmp_path
 
 
 def test_cli_errors_are_clear(small_dataset, tmp_path):
-    run = lambda *a: subprocess.run([sys.executable, "train/run.py", *map(str, a)], cwd=REPO, capture_output=True, text=True)  # noqa: E731
+    run = lambda *a: subprocess.run([sys.executable, "train/run.py", *map(str, a)], cwd=REPO, capture_output=True, text=True)
     r = run("--data", small_dataset, "--policy", "nope")
     assert r.returncode == 2 and "invalid choice" in r.stderr
     r = run("--data", small_dataset, "--history", "4", "--preset", "tiny", "--out", tmp_path / "x")

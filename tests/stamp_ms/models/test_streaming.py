@@ -9,11 +9,12 @@ from stamp_ms.models import make_config, make_policy
 from stamp_ms.models.streaming import StreamingPolicy
 
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.gpu)])
 @pytest.mark.parametrize("time_index", ["absolute", "window"])
-def test_streaming_equals_full_window_recompute(time_index):
+def test_streaming_equals_full_window_recompute(time_index, device):
     torch.manual_seed(0)
     cfg = make_config("stamp", "tiny", num_points=48, time_index=time_index)
-    policy = make_policy(cfg).eval()
+    policy = make_policy(cfg).eval().to(device)
     wcfg = cfg.window_config()
     rng = np.random.default_rng(0)
     # two environments whose episodes end at different steps (lengths 13 then 9; 6 then 16)
@@ -33,8 +34,8 @@ def test_streaming_equals_full_window_recompute(time_index):
                             "past_actions": np.where(w["past_valid"][:, None], ep["act"][w["past"]], 0), "past_action_mask": w["past_valid"]})
             frames.append({"point_cloud": ep["pc"][t], "agent_pos": ep["pos"][t], "timesteps": np.int64(t),
                            "past_actions": windows[-1]["past_actions"], "past_action_mask": w["past_valid"]})
-        stack = lambda items: {key: torch.as_tensor(np.stack([it[key] for it in items])) for key in items[0]}  # noqa: E731
-        noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+        stack = lambda items: {key: torch.as_tensor(np.stack([it[key] for it in items]), device=device) for key in items[0]}
+        noise = torch.randn(2, cfg.action_horizon, cfg.action_dim).to(device)
         streamed = stream.step(stack(frames), noise=noise)
         full = policy.predict_action(stack(windows), noise=noise)
         worst = max(worst, (streamed - full).abs().max().item())

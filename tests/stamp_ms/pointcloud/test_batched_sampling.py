@@ -26,6 +26,16 @@ def test_batched_fps_picks_the_points_open3d_picks_in_the_same_order():
         np.testing.assert_array_equal(pts[b][idx[b].numpy()], ref.points)
 
 
+@pytest.mark.gpu
+def test_batched_fps_on_cuda_equals_open3d():
+    pts = clouds(4, 3000, seed=5)
+    t = torch.as_tensor(pts, device="cuda")
+    idx, padded = batched_farthest_point_sample(t, crop_mask(t, BOX), 512)
+    assert idx.device.type == "cuda" and padded.tolist() == [0, 0, 0, 0]
+    for b in range(4):
+        np.testing.assert_array_equal(idx[b].cpu().numpy(), make_cloud(pts[b], BOX, 512).indices)
+
+
 def test_rows_with_few_points_repeat_them_in_order_and_count_the_padding():
     pts = clouds(2, 400, seed=1)
     t = torch.as_tensor(pts)

@@ -1,0 +1,365 @@
+"""New point clouds for a stored dataset: restore each stored simulator state and render it, without an expert or physics.
+
+  python datagen/recloud.py data/metaworld/assembly.h5 --out data/metaworld/assembly_n512.h5 --num-points 512
+  python datagen/recloud.py IN.h5 --out OUT.h5 --camera corner3 --width 128 --height 128 --rgb
+
+Observation options not given keep the input file's own values (--obs-preset starts from a suite preset
+instead). Everything but obs/point_cloud (and obs/point_rgb) is copied; agent_pos and full_state are
+recomputed from each restored state and must equal the stored ones, else the file is refused. Writing is
+resumable (finished demos are kept in OUT.recloud-parts/) and atomic; IN is only read. Format:
+docs/dataset-format.md, "New clouds from stored states".
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# datagen/inspect.py is named like the standard library's `inspect`; a script here would put
+# this folder first on sys.path and shadow it. Drop that entry before anything imports `inspect`.
+if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
+    sys.path.pop(0)
+
+import argparse
+import hashlib
+import json
+import shlex
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from datagen.collect import check_output_path
+from datagen.collection import CollectConfig, PartsDir, package_versions, provenance
+from datagen.obs_options import add_observation_arguments, obs_config_from_args
+from envs import ObsConfig, PointCloudEnv, make_env, suite_class
+from stamp_ms.atomic_files import atomic_path, is_disk_full
+from stamp_ms.cli import run_main
+from stamp_ms.config_diff import config_differences
+from stamp_ms.data.hdf5_format import _put, decode_attr, demo_keys, open_dataset, read_array, write_dataset
+from stamp_ms.errors import DatasetError, StampError
+from stamp_ms.output_lock import exclusive_output
+
+# Suites refused up front, with the reason: a restored state does not reproduce their stored observations.
+NOT_REPRODUCIBLE = {
+    "adroit": "the step (gymnasium's MuJoCo step, 5 physics substeps, no mj_forward after them) observes the body "
+              "positions of the last substep, which the stored per-step states do not hold",
+}
+NEW_OBS_KEYS = ("point_cloud", "point_rgb")  # what a recloud writes anew; every other array is copied
+CHECKED_OBS_KEYS = ("agent_pos", "full_state")  # recomputed from the restored state and compared with the stored
+
+
+# ---- the source -------------------------------------------------------------
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class Source:
+    path: Path
+    sha256: str
+    cfg: CollectConfig
+    attrs: dict[str, Any]  # the data group's attributes, decoded
+    demos: list[str]
+    steps: int
+
+
+def read_source(path: Path) -> Source:
+    """The input file, refused with what to do when it cannot be reclouded."""
+    with open_dataset(path) as f:
+        attrs = {k: decode_attr(v) for k, v in f["data"].attrs.items()}
+        demos = demo_keys(f)
+        if not demos:
+            raise DatasetError(f"{path} holds no demos; there is nothing to recloud")
+        stateless = [k for k in demos if "states" not in f[f"data/{k}"] or "episode_record" not in f[f"data/{k}"].attrs]
+        if stateless:
+            origin = attrs.get("config", {}).get("source") if isinstance(attrs.get("config"), dict) else None
+            made = f" (it was converted from {origin})" if origin else ""
+            raise DatasetError(
+                f"{path} cannot be reclouded: it stores no simulator states{made} ({stateless[0]} has no states or "
+                "episode_record). Only files made by datagen/collect.py (or convert.py --from maniskill) store them; "
+                "collect the task again with the new observation options instead."
+            )
+        steps = sum(int(f[f"data/{k}"].attrs["num_samples"]) for k in demos)
+    try:
+        cfg = CollectConfig.from_dict(attrs["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise DatasetError(f"{path} has no readable collection config ({type(e).__name__}: {e}); it cannot be "
+                           "reclouded. Re-collect it with datagen/collect.py.") from e
+    if cfg.suite in NOT_REPRODUCIBLE:
+        raise StampError(f"{path} cannot be reclouded: in {cfg.suite}, {NOT_REPRODUCIBLE[cfg.suite]}, so restored states "
+                         "would not give the observations the demos were recorded with. Collect the dataset again "
+                         "with the new observation options (datagen/collect.py).")
+    if suite_class(cfg.suite).observe_state is PointCloudEnv.observe_state:  # an unknown suite says so here, too
+        raise StampError(f"{path} cannot be reclouded: the {cfg.suite} adapter cannot render a stored simulator state "
+                         "(metaworld's can). Collect the dataset again with the new "
+                         "observation options (datagen/collect.py).")
+    return Source(path, sha256_of(path), cfg, attrs, demos, steps)
+
+
+def recloud_settings(src: Source, obs: ObsConfig) -> dict[str, Any]:
+    """What decides the output: the source's bytes and the new observation config; checked on resume."""
+    new = CollectConfig(src.cfg.suite, src.cfg.task, obs, src.cfg.max_steps, src.cfg.seed, src.cfg.env_options)
+    return {"recloud_of": src.sha256, "obs": new.to_dict()["obs"]}
+
+
+# ---- the parts directory ----------------------------------------------------
+
+
+class RecloudParts(PartsDir):
+    """`OUT.recloud-parts/`: settings.json and demo_XXXXXX.h5, one per finished demo of the input."""
+
+    def __init__(self, out: Path) -> None:
+        self.root = out.with_name(out.name + ".recloud-parts")
+
+    def demo_path(self, index: int) -> Path:
+        return self.root / f"demo_{index:06d}.h5"
+
+    def done(self) -> dict[int, bool]:
+        return {int(p.stem.split("_")[1]): True for p in self.root.glob("demo_*.h5")}
+
+
+# ---- one demo ---------------------------------------------------------------
+
+
+def _mismatch(path: Path, demo: str, key: str, t: int, new: np.ndarray, old: np.ndarray) -> DatasetError:
+    diff = float(np.abs(np.asarray(new, np.float64) - np.asarray(old, np.float64)).max()) if new.shape == old.shape else float("nan")
+    return DatasetError(
+        f"{path}: restoring {demo}/states[{t}] does not give the stored obs/{key} (max difference {diff:.3g}), so the "
+        "stored states do not describe these observations here (other simulator or package versions than the "
+        "file's package_versions?). Nothing was written for this demo; recloud with the packages that made the "
+        "file, or re-collect it."
+    )
+
+
+def recloud_demo(env: PointCloudEnv, src: Source, index: int, parts: RecloudParts) -> tuple[int, int]:
+    """Render demo `index` of the source from its states into its part file; returns (steps, padded frames)."""
+    name = src.demos[index]
+    with h5py.File(src.path, "r") as f:
+        g = f[f"data/{name}"]
+        states = read_array(g, "states")
+        stored = {k: read_array(g, f"obs/{k}") for k in CHECKED_OBS_KEYS if k in g["obs"]}
+        record = decode_attr(g.attrs["episode_record"])
+        env.reset_to(record, states[0])
+        frames: dict[str, list[np.ndarray]] = {}
+        padded = []
+        for t, state in enumerate(states):
+            obs = env.observe_state(state)
+            for k, old in stored.items():
+                if not np.array_equal(obs[k], old[t]):
+                    raise _mismatch(src.path, name, k, t, obs[k], old[t])
+            for k in NEW_OBS_KEYS:
+                if k in obs:
+                    frames.setdefault(k, []).append(obs[k])
+            padded.append(int(obs["num_padded"]))
+        camera = env.camera_pose().to_dict()
+        with atomic_path(parts.demo_path(index)) as tmp, h5py.File(tmp, "w") as out:
+            demo = out.create_group("demo")
+            for k, v in g.attrs.items():
+                demo.attrs[k] = v
+            for k in g:
+                if k != "obs":
+                    f.copy(g[k], demo, name=k)
+            new_obs = demo.create_group("obs")
+            for k in g["obs"]:
+                if k not in NEW_OBS_KEYS:
+                    f.copy(g[f"obs/{k}"], new_obs, name=k)
+            for k, v in frames.items():
+                _put(new_obs, k, np.stack(v))
+            p = np.asarray(padded)
+            demo.attrs["camera"] = json.dumps(camera)
+            demo.attrs["padded_frames"] = int((p > 0).sum())
+            demo.attrs["max_padded_points"] = int(p.max())
+    return len(states), int((p > 0).sum())
+
+
+# ---- the whole run ----------------------------------------------------------
+
+
+@dataclass
+class RecloudSummary:
+    out: str
+    demos: int
+    new_demos: int
+    steps: int
+    seconds: float
+    padded_frames: int
+    assembled: bool
+
+
+def existing_output(out: Path, settings: dict[str, Any], src: Source) -> bool:
+    """True if `out` already is this recloud; refuses any other file there."""
+    if not out.exists():
+        return False
+    with open_dataset(out) as f:
+        a = {k: decode_attr(v) for k, v in f["data"].attrs.items()}
+    made = a.get("recloud", {}) if isinstance(a.get("recloud"), dict) else {}
+    if not made:
+        raise DatasetError(f"{out} already exists and is not a recloud of {src.path}; it was left untouched. "
+                           "Choose another --out, or delete the file.")
+    old = {"recloud_of": made.get("source_sha256"), "obs": a.get("config", {}).get("obs")}
+    diffs = config_differences(old, settings)
+    if diffs:
+        raise DatasetError(
+            f"{out} already exists and was made with other settings:\n  " + "\n  ".join(diffs)
+            + "\nIt was left untouched (recloud_of is the sha256 of the file it was made from). Choose another "
+            "--out, or delete the file to recloud into it."
+        )
+    return True
+
+
+def recloud(src: Source, obs: ObsConfig, out: Path, *, command: str = "",
+            progress: Callable[[int, int], None] | None = None) -> RecloudSummary:
+    """Write `out`: the source with new clouds. Resumes the demos a killed run finished; one writer per output."""
+    if out.resolve() == src.path.resolve():
+        raise StampError(f"--out {out} is the input file; the input is never modified. Choose another --out.")
+    with exclusive_output(out, "a recloud"):
+        try:
+            return _recloud(src, obs, out, command, progress)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            raise StampError(f"the disk is full ({e}). Finished demos are kept in {RecloudParts(out).root} and "
+                             f"{out} is untouched; free space and run the same command again to resume.") from e
+
+
+def _recloud(src: Source, obs: ObsConfig, out: Path, command: str,
+             progress: Callable[[int, int], None] | None) -> RecloudSummary:
+    settings = recloud_settings(src, obs)
+    parts = RecloudParts(out)
+    if existing_output(out, settings, src) and not parts.exists():
+        return RecloudSummary(str(out), len(src.demos), 0, 0, 0.0, 0, assembled=False)
+    parts.open(settings)
+    done = parts.done()
+    todo = [i for i in range(len(src.demos)) if i not in done]
+    t0 = time.perf_counter()
+    steps = padded = 0
+    if progress:
+        progress(len(done), len(src.demos))
+    if todo:
+        env = make_env(src.cfg.suite, src.cfg.task, obs, src.cfg.env_options)
+        try:
+            for i in todo:
+                n, p = recloud_demo(env, src, i, parts)
+                steps += n
+                padded += p
+                done[i] = True
+                if progress:
+                    progress(len(done), len(src.demos))
+        finally:
+            env.close()
+    seconds = time.perf_counter() - t0
+    _assemble(src, obs, out, parts, command)
+    parts.remove()
+    return RecloudSummary(str(out), len(src.demos), len(todo), steps, seconds, padded, assembled=True)
+
+
+def _assemble(src: Source, obs: ObsConfig, out: Path, parts: RecloudParts, command: str) -> None:
+    handles = [h5py.File(parts.demo_path(i), "r") for i in range(len(src.demos))]
+    try:
+        with h5py.File(src.path, "r") as f:
+            masks = {m: [n.decode() for n in f[f"mask/{m}"][()]] for m in ("train", "valid") if f"mask/{m}" in f}
+        new_cfg = CollectConfig(src.cfg.suite, src.cfg.task, obs, src.cfg.max_steps, src.cfg.seed, src.cfg.env_options)
+        cfg = {**src.attrs["config"], **new_cfg.to_dict()}  # keys the source added (a converted file's source) stay
+        a = src.attrs
+        made = {
+            "source": str(src.path.resolve()),
+            "source_sha256": src.sha256,
+            "source_command": a.get("command", ""),
+            "source_created": a.get("created", ""),
+            "source_obs": a["config"].get("obs"),
+            "source_package_versions": a.get("package_versions", {}),
+        }
+        carried = {k: v for k, v in a.items() if k not in {"total", "env_args", "stamp_ms_format", "suite", "task", "config",
+                                                            "camera", "crop_box", "num_points", "package_versions",
+                                                            "command", "created", "recloud"}}
+        first = handles[0]["demo"].attrs
+        with atomic_path(out) as tmp:  # OUT appears only complete, with the source's own split
+            write_dataset(
+                tmp,
+                (h["demo"] for h in handles),
+                suite=a["suite"],
+                task=a["task"],
+                env_args=a["env_args"],
+                config=cfg,
+                extra={
+                    **carried,  # attempts_failed and whatever else the source recorded
+                    "camera": json.loads(first["camera"]),
+                    "crop_box": {"low": list(obs.crop_low), "high": list(obs.crop_high)},
+                    "num_points": obs.num_points,
+                    "package_versions": package_versions(),
+                    "recloud": made,
+                    **provenance(command),
+                },
+            )
+            _copy_masks(tmp, masks)
+    finally:
+        for h in handles:
+            h.close()
+
+
+def _copy_masks(path: Path, masks: dict[str, list[str]]) -> None:
+    """Keep the source's train/valid split (the demo names are the same, in the same order)."""
+    with h5py.File(path, "r+") as f:
+        for m, names in masks.items():
+            del f[f"mask/{m}"]
+            f["mask"].create_dataset(m, data=np.array(names, dtype="S"))
+        f.flush()
+
+
+# ---- command line -----------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="datagen/recloud.py", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("input", type=Path, metavar="IN.h5", help="a dataset made by datagen/collect.py (read only)")
+    p.add_argument("--out", type=Path, required=True, help="the new .h5 file")
+    add_observation_arguments(p.add_argument_group("observation (defaults: the input file's own)"))
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
+    src = read_source(args.input)
+    obs = obs_config_from_args(src.cfg.suite, args, src.cfg.task, base=src.cfg.obs)
+    check_output_path(args.out)
+    bars: list[tqdm] = []
+
+    def progress(done: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, desc=f"recloud {src.cfg.task}", unit="demo", dynamic_ncols=True))
+        bars[0].n = done
+        bars[0].refresh()
+
+    try:
+        s = recloud(src, obs, args.out, command=shlex.join([sys.executable, *sys.argv]), progress=progress)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: finished demos are kept in {RecloudParts(args.out).root}; run the same command again "
+              "to resume.", file=sys.stderr)
+        return 130
+    finally:
+        for bar in bars:
+            bar.close()
+    if not s.assembled:
+        print(f"{s.out} already is this recloud of {args.input} ({s.demos} demos); nothing to do.")
+        return 0
+    rate = s.steps / s.seconds if s.seconds else 0.0
+    print(f"reclouded {s.new_demos} of {s.demos} demos ({s.steps} steps in {s.seconds:.1f} s, {rate:.0f} steps/s) of "
+          f"{src.cfg.suite}/{src.cfg.task} with {obs.camera} {obs.width}x{obs.height}, N = {obs.num_points}; "
+          f"frames with padded clouds: {s.padded_frames}; wrote {s.out} ({Path(s.out).stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(main)

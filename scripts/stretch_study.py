@@ -1,0 +1,115 @@
+"""Frame-shared stretches against i.i.d. windows: the same step budget and seeds, stretch lengths side by side.
+
+  python scripts/stretch_study.py [--tasks button-press drawer-open] [--stretches 1 4 16] [--seeds 0]
+      [--steps 200] [--batch-size 32] [--out runs/stretch_study] [--markdown docs/stretch-study.md]
+
+A stretch of 1 is DP3's batch of independent windows; longer stretches share their frames' encodings
+(`stamp_ms/data/stretch_batches.py`). For each task it collects the demos once (`datagen/collect.py`, a
+held-out share in mask/valid), then trains tiny STAMP with `train/run.py` once per (stretch, seed) and
+reads what the run measured at its end: the held-out action MSE (mask/valid demos) and the success rate
+of the EMA weights on fresh evaluation episodes. A rerun skips runs whose results.json exists. The table
+it prints (and writes with --markdown) is docs/stretch-study.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from stamp_ms.atomic_files import write_json_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(cmd: list[str], log: Path) -> None:
+    with log.open("w") as f:
+        r = subprocess.run([sys.executable, *cmd], cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
+    if r.returncode:
+        raise SystemExit(f"{' '.join(cmd[:2])} failed (exit {r.returncode}); see {log}")
+
+
+def final_metrics(run_dir: Path) -> dict[str, float]:
+    """The last evaluation the run logged (the one at its end)."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    last = [r for r in rows if "eval/val_action_mse" in r][-1]
+    speed = [r["train/samples_per_s"] for r in rows if "train/samples_per_s" in r]
+    return {"step": last["step"], "val_action_mse": last["eval/val_action_mse"],
+            "success_rate": last["eval/success_rate"], "windows_per_s": sorted(speed)[len(speed) // 2]}
+
+
+def study(args: argparse.Namespace) -> list[dict]:
+    rows = []
+    for task in args.tasks:
+        data = args.out / f"{task}.h5"
+        if not data.exists():
+            print(f"collecting {args.episodes} {task} demos", flush=True)
+            run(["datagen/collect.py", "--suite", "metaworld", "--task", task, "--episodes", str(args.episodes),
+                 "--workers", "2", "--valid-fraction", str(args.valid_fraction), "--out", str(data)], args.out / f"{task}.log")
+        for seed in args.seeds:
+            for stretch in args.stretches:
+                run_dir = args.out / task / f"stretch{stretch}_seed{seed}"
+                if not (run_dir / "results.json").exists():
+                    t0 = time.perf_counter()
+                    run(["train/run.py", "--data", str(data), "--policy", "stamp", "--preset", "tiny", "--steps", str(args.steps),
+                         "--batch-size", str(args.batch_size), "--stretch", str(stretch), "--seed", str(seed),
+                         "--lr", "2e-3", "--warmup-steps", str(args.steps // 10), "--cfm-delta-t", "0.1",
+                         "--eval-every", "0", "--rollout-episodes", str(args.eval_episodes), "--rollout-envs", "2",
+                         "--final-episodes", "0", "--video-episodes", "0", "--out", str(run_dir)], args.out / f"{task}_{run_dir.name}.log")
+                    (run_dir / "wall_s.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+                row = {"task": task, "stretch": stretch, "seed": seed, "eval_episodes": args.eval_episodes,
+                       **final_metrics(run_dir), "wall_s": float((run_dir / "wall_s.txt").read_text())}
+                rows.append(row)
+                print(f"{task} stretch {stretch} seed {seed}: held-out MSE {row['val_action_mse']:.4f}, "
+                      f"success {row['success_rate']:.2f}, {row['windows_per_s']:.1f} windows/s", flush=True)
+    return rows
+
+
+def table(rows: list[dict], args: argparse.Namespace) -> str:
+    lines = ["| task | stretch | seeds | held-out action MSE | success (EMA) | windows/s | run wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for task in args.tasks:
+        for stretch in args.stretches:
+            rs = [r for r in rows if r["task"] == task and r["stretch"] == stretch]
+            mse = sum(r["val_action_mse"] for r in rs) / len(rs)
+            ok = sum(r["success_rate"] * r["eval_episodes"] for r in rs)
+            n = sum(r["eval_episodes"] for r in rs)
+            lines.append(f"| {task} | {stretch} | {len(rs)} | {mse:.4f} | {ok / n:.2f} ({round(ok)}/{n}) | "
+                         f"{sum(r['windows_per_s'] for r in rs) / len(rs):.1f} | {sum(r['wall_s'] for r in rs) / len(rs):.0f} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=["button-press", "drawer-open"])
+    p.add_argument("--stretches", nargs="+", type=int, default=[1, 4, 16])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--batch-size", type=int, default=32, help="windows per batch, the same for every stretch")
+    p.add_argument("--episodes", type=int, default=12, help="demos collected per task")
+    p.add_argument("--valid-fraction", type=float, default=0.17, help="share of demos held out for the action MSE")
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--out", type=Path, default=Path("runs/stretch_study"))
+    p.add_argument("--markdown", type=Path, help="write the table here (between the study markers)")
+    args = p.parse_args()
+    args.out = args.out.resolve()
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = study(args)
+    settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    write_json_atomic(args.out / "study.json", {"settings": settings, "runs": rows})
+    text = table(rows, args)
+    print(text)
+    if args.markdown:
+        doc = args.markdown.read_text()
+        start, end = "<!-- study table: scripts/stretch_study.py -->", "<!-- end study table -->"
+        head, rest = doc.split(start)
+        args.markdown.write_text(f"{head}{start}\n{text}\n{end}{rest.split(end)[1]}")
+        print(f"wrote {args.markdown}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

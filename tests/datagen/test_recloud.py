@@ -1,0 +1,178 @@
+"""datagen/recloud.py on real MetaWorld files: new clouds from the stored states, everything else copied."""
+
+import hashlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from tests.conftest import REPO, run_cli
+
+SOURCE_ARGS = ("--task", "reach", "--episodes", "2", "--max-steps", "50", "--num-points", "128")  # reach needs ~40 steps
+
+
+def sha256(path) -> str:
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+def arrays(path) -> dict[str, np.ndarray]:
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def data_attrs(path, group="data") -> dict:
+    with h5py.File(path, "r") as f:
+        return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f[group].attrs.items()}
+
+
+def rate(stdout: str) -> float:
+    return float(re.search(r"([\d.]+) (?:env )?steps/s", stdout).group(1))
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory):
+    out = tmp_path_factory.mktemp("recloud") / "reach.h5"
+    r = run_cli("collect", *SOURCE_ARGS, "--out", out)
+    assert r.returncode == 0, r.stderr
+    return out, sha256(out), r.stdout
+
+
+@pytest.fixture(scope="module")
+def recloud64(source):
+    src, _, _ = source
+    out = src.with_name("reach_n64.h5")
+    r = run_cli("recloud", src, "--out", out, "--num-points", "64")
+    assert r.returncode == 0, r.stderr
+    return out, r
+
+
+def test_own_settings_reproduce_the_clouds_bit_for_bit(source, tmp_path):
+    src, digest, collect_out = source
+    out = tmp_path / "same.h5"
+    r = run_cli("recloud", src, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert "steps/s" in r.stdout and "reclouded 2 of 2 demos" in r.stdout
+    print(f"\ncollection: {rate(collect_out):.1f} env steps/s; recloud: {rate(r.stdout):.1f} steps/s")  # pytest -s shows it
+    a, b = arrays(src), arrays(out)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k  # clouds, states, actions, ... and the masks
+    for demo in ("data/demo_0", "data/demo_1"):
+        assert data_attrs(src, demo) == data_attrs(out, demo)
+    sa, oa = data_attrs(src), data_attrs(out)
+    assert {k for k in sa if sa[k] != oa.get(k)} <= {"command", "created", "package_versions"}
+    assert set(oa) - set(sa) == {"recloud"}
+    made = json.loads(oa["recloud"])
+    assert made["source_sha256"] == digest and made["source"] == str(src.resolve())
+    assert made["source_command"] == sa["command"] and "recloud.py" in oa["command"]
+    assert sha256(src) == digest
+    again = run_cli("recloud", src, "--out", out)  # a finished recloud is recognised, not redone
+    assert again.returncode == 0 and "nothing to do" in again.stdout, again.stderr
+
+
+def test_another_point_count_changes_only_the_clouds(source, recloud64):
+    src, digest, _ = source
+    out, _ = recloud64
+    a, b = arrays(src), arrays(out)
+    assert a.keys() == b.keys()
+    for k in a:
+        if k.endswith("obs/point_cloud"):
+            assert b[k].shape == (a[k].shape[0], 64, 3) and b[k].dtype == np.float32
+            # farthest-point sampling from the same first point: the 64 are spread over the same crop
+            assert np.all(b[k][:, :, 2] >= 0.003 - 1e-6)
+        else:
+            assert np.array_equal(a[k], b[k]), k
+    cfg_a, cfg_b = json.loads(data_attrs(src)["config"]), json.loads(data_attrs(out)["config"])
+    assert cfg_b["obs"] == {**cfg_a["obs"], "num_points": 64}
+    assert {k: v for k, v in cfg_b.items() if k != "obs"} == {k: v for k, v in cfg_a.items() if k != "obs"}
+    oa = data_attrs(out)
+    assert oa["num_points"] == 64
+    made = json.loads(oa["recloud"])
+    assert made["source_sha256"] == digest and made["source_obs"] == cfg_a["obs"]
+    assert sha256(src) == digest
+
+
+def test_existing_output_with_other_settings_is_refused(source, recloud64):
+    src, digest, _ = source
+    out, _ = recloud64
+    before = sha256(out)
+    r = run_cli("recloud", src, "--out", out, "--num-points", "32")
+    assert r.returncode != 0
+    assert "already exists and was made with other settings" in r.stderr and "num_points" in r.stderr, r.stderr
+    assert sha256(out) == before and sha256(src) == digest
+    r = run_cli("recloud", src, "--out", src)  # the input is never the output
+    assert r.returncode != 0 and "is the input file" in r.stderr, r.stderr
+    assert sha256(src) == digest
+
+
+@pytest.mark.parametrize("suite, says", [("adroit", "last substep"), ("maniskill", "cannot render a stored simulator state")])
+def test_suites_that_cannot_reproduce_their_observations_are_refused(source, tmp_path, suite, says):
+    from datagen.recloud import read_source
+    from stamp_ms.errors import StampError
+
+    src, digest, _ = source
+    other = tmp_path / f"{suite}.h5"
+    other.write_bytes(src.read_bytes())
+    with h5py.File(other, "r+") as f:  # the same file, as if that suite had made it
+        f["data"].attrs["config"] = json.dumps({**json.loads(f["data"].attrs["config"]), "suite": suite})
+    with pytest.raises(StampError, match=f"cannot be reclouded.*{says}"):
+        read_source(other)
+    assert sha256(src) == digest
+
+
+def test_file_without_states_missing_or_corrupt_input_is_refused(tmp_path):
+    from datagen.recloud import read_source
+    from stamp_ms.errors import DatasetError
+    from tests.datagen.test_convert import write_dp3_zarr
+
+    zarr_path = tmp_path / "reach_expert.zarr"
+    write_dp3_zarr(zarr_path)
+    converted = tmp_path / "converted.h5"
+    r = run_cli("convert", "--from", "dp3-zarr", zarr_path, "--out", converted, "--task", "reach")
+    assert r.returncode == 0, r.stderr
+    digest = sha256(converted)
+    r = run_cli("recloud", converted, "--out", tmp_path / "new.h5", "--num-points", "32")
+    assert r.returncode != 0
+    assert "cannot be reclouded: it stores no simulator states" in r.stderr, r.stderr
+    assert sha256(converted) == digest and not (tmp_path / "new.h5").exists()
+    with pytest.raises(DatasetError, match="does not exist"):
+        read_source(tmp_path / "nope.h5")
+    corrupt = tmp_path / "corrupt.h5"
+    corrupt.write_bytes(b"not an hdf5 file" * 100)
+    with pytest.raises(DatasetError, match="not a readable HDF5 file"):
+        read_source(corrupt)
+
+
+def test_killed_recloud_resumes_with_only_the_missing_demos(source, recloud64, tmp_path):
+    from datagen.recloud import RecloudParts
+
+    src, digest, _ = source
+    ref, _ = recloud64
+    out = tmp_path / "killed.h5"
+    proc = subprocess.Popen([sys.executable, "datagen/recloud.py", str(src), "--out", str(out), "--num-points", "64"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    parts = RecloudParts(out)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (parts.exists() and parts.done()):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = parts.done()
+    assert len(done) == 1, done  # killed between its two demos
+    assert not out.exists()  # never half-written
+    r = run_cli("recloud", src, "--out", out, "--num-points", "64")
+    assert r.returncode == 0, r.stderr
+    assert "reclouded 1 of 2 demos" in r.stdout, r.stdout
+    assert not parts.exists()
+    a, b = arrays(ref), arrays(out)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    assert sha256(src) == digest
