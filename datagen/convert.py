@@ -35,17 +35,17 @@ import sys
 if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
     sys.path.pop(0)
 
-import argparse  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Iterator  # noqa: E402
+import argparse
+from pathlib import Path
+from typing import Iterator
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from datagen.collection import provenance  # noqa: E402
-from datagen.obs_options import add_observation_arguments, obs_config_from_args  # noqa: E402
-from stamp_ms.cli import fraction, positive_int, run_main  # noqa: E402
-from stamp_ms.data.hdf5_format import Episode, write_dataset  # noqa: E402
-from stamp_ms.errors import DatasetError, StampError  # noqa: E402
+from datagen.collection import provenance
+from datagen.obs_options import add_observation_arguments, obs_config_from_args
+from stamp_ms.cli import fraction, positive_int, run_main
+from stamp_ms.data.hdf5_format import Episode, write_dataset
+from stamp_ms.errors import DatasetError, StampError
 
 _REQUIRED = ("data/point_cloud", "data/state", "data/action", "meta/episode_ends")
 

@@ -45,13 +45,15 @@ def study(args: argparse.Namespace) -> list[dict]:
     rows = []
     for task in args.tasks:
         data = args.out / f"{task}.h5"
-        if not data.exists():
+        if not data.exists() and not args.report_only:
             print(f"collecting {args.episodes} {task} demos", flush=True)
             run(["datagen/collect.py", "--suite", "metaworld", "--task", task, "--episodes", str(args.episodes),
                  "--workers", "2", "--valid-fraction", str(args.valid_fraction), "--out", str(data)], args.out / f"{task}.log")
         for seed in args.seeds:
             for stretch in args.stretches:
                 run_dir = args.out / task / f"stretch{stretch}_seed{seed}"
+                if args.report_only and not (run_dir / "results.json").exists():
+                    continue
                 if not (run_dir / "results.json").exists():
                     t0 = time.perf_counter()
                     run(["train/run.py", "--data", str(data), "--policy", "stamp", "--preset", "tiny", "--steps", str(args.steps),
@@ -74,6 +76,9 @@ def table(rows: list[dict], args: argparse.Namespace) -> str:
     for task in args.tasks:
         for stretch in args.stretches:
             rs = [r for r in rows if r["task"] == task and r["stretch"] == stretch]
+            if not rs:
+                lines.append(f"| {task} | {stretch} | 0 | not run | not run | | |")
+                continue
             mse = sum(r["val_action_mse"] for r in rs) / len(rs)
             ok = sum(r["success_rate"] * r["eval_episodes"] for r in rs)
             n = sum(r["eval_episodes"] for r in rs)
@@ -93,6 +98,7 @@ def main() -> int:
     p.add_argument("--valid-fraction", type=float, default=0.17, help="share of demos held out for the action MSE")
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--out", type=Path, default=Path("runs/stretch_study"))
+    p.add_argument("--report-only", action="store_true", help="tabulate the finished runs (others: 'not run'), start none")
     p.add_argument("--markdown", type=Path, help="write the table here (between the study markers)")
     args = p.parse_args()
     args.out = args.out.resolve()

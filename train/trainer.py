@@ -293,12 +293,18 @@ class Trainer:
                                 num_workers=tcfg.num_workers, persistent_workers=False)
             for batch in loader:
                 batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-                B = len(batch["actions"])
-                noise = self.global_noise(st.step, B * self.world).slice(slice(self.rank * B, (self.rank + 1) * B)).to(self.device)
+                # Ranks may hold different window counts (an episode's last stretch is shorter): each takes its
+                # slice of the global batch's noise, and weights its mean loss by its share of the windows, so that
+                # DDP's gradient average is the global batch's mean, as in one process.
+                sizes = [sum(self.dataset.stretches[i][2] for i in share)
+                         for share in self.batches.rank_shares(st.epoch, st.batch_in_epoch)]
+                B, N, lo = sizes[self.rank], sum(sizes), sum(sizes[:self.rank])
+                assert B == len(batch["actions"]), (B, len(batch["actions"]))
+                noise = self.global_noise(st.step, N).slice(slice(lo, lo + B)).to(self.device)
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=tcfg.bf16):
                     loss, logs = self.model_loss(batch, noise)
                 self.opt.zero_grad(set_to_none=True)
-                loss.backward()
+                (loss * (B * self.world / N)).backward()
                 gnorm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), max_norm).item()
                 if not (math.isfinite(gnorm) and math.isfinite(logs["loss"])):  # both already synced scalars
                     bar.close()
@@ -308,7 +314,7 @@ class Trainer:
                 self.ema.update(self.policy)
                 st.step += 1
                 st.batch_in_epoch += 1
-                n_log += B * self.world
+                n_log += N
                 if st.step % tcfg.log_every == 0 or st.step == self.total_steps:
                     dt = time.perf_counter() - t_log
                     self._log({**{f"train/{k}": v for k, v in logs.items()}, "train/lr": self.sched.get_last_lr()[0],

@@ -95,10 +95,20 @@ class EpochBatches(Sampler[list[int]]):
     def __len__(self) -> int:
         return self.n // self.per_batch - self.start
 
+    def _order(self, epoch: int) -> list[int]:
+        g = torch.Generator().manual_seed(self.seed * 100_003 + epoch)
+        return torch.randperm(self.n, generator=g).tolist()
+
     def __iter__(self) -> Iterator[list[int]]:
-        g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
-        order = torch.randperm(self.n, generator=g).tolist()
+        order = self._order(self.epoch)
         share = self.per_batch // self.world
         for b in range(self.start, self.n // self.per_batch):
             batch = order[b * self.per_batch:(b + 1) * self.per_batch]
             yield batch[self.rank * share:(self.rank + 1) * share]
+
+    def rank_shares(self, epoch: int, b: int) -> list[list[int]]:
+        """The stretch indices of global batch `b` of `epoch`, per rank: what every rank's `__iter__` yields there.
+        A rank's window count follows from it (stretches differ in length), without communication."""
+        batch = self._order(epoch)[b * self.per_batch:(b + 1) * self.per_batch]
+        share = self.per_batch // self.world
+        return [batch[r * share:(r + 1) * share] for r in range(self.world)]
