@@ -1,15 +1,13 @@
-import hashlib
 
 import h5py
 import numpy as np
 
 from datagen.collection import CollectConfig, PartsDir
 from stamp_ms.data import read_info
+from datagen.recloud import sha256_of as sha
 from tests.conftest import kill_collection, run_cli
 
 
-def sha(path) -> str:
-    return hashlib.sha256(open(path, "rb").read()).hexdigest()
 
 
 def test_real_collection(reach_dataset):

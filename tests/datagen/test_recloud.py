@@ -1,6 +1,5 @@
 """datagen/recloud.py on real MetaWorld files: new clouds from the stored states, everything else copied."""
 
-import hashlib
 import json
 import os
 import re
@@ -13,13 +12,12 @@ import h5py
 import numpy as np
 import pytest
 
+from datagen.recloud import sha256_of as sha256
 from tests.conftest import REPO, run_cli
 
 SOURCE_ARGS = ("--task", "reach", "--episodes", "2", "--max-steps", "50", "--num-points", "128")  # reach needs ~40 steps
 
 
-def sha256(path) -> str:
-    return hashlib.sha256(open(path, "rb").read()).hexdigest()
 
 
 def arrays(path) -> dict[str, np.ndarray]:
