@@ -83,7 +83,8 @@ def main() -> int:
             print(f"; stamp / flowpolicy = {targets['stamp_over_flowpolicy']:.2f} (target >= 1.0)", end="")
         print()
     if args.json:
-        write_json_atomic(args.json, {"suite": args.suite, "task": task, "workers": args.workers, "cpus": os.cpu_count(),
+        write_json_atomic(args.json, {"command": "python bench/eval_throughput.py " + " ".join(sys.argv[1:]), "suite": args.suite,
+                                      "task": task, "workers": args.workers, "cpus": os.cpu_count(),
                                       "rows": rows, **targets})
     return 0
 

@@ -38,4 +38,6 @@ $PY train/run.py --data "$OUT_DIR/reach.h5" --preset small --steps 60 --batch-si
 # 4. parallel rollouts with GPU inference: 8 worker envs, one batched policy call per step
 timeout 300 $PY train/eval.py --ckpt "$OUT_DIR/run/latest.pt" --episodes 16 --num-envs 8 --max-steps 100 --device cuda --quiet \
   --json "$OUT_DIR/eval_cuda.json" 2>&1 | tail -8
+# 5. evaluation vs collection throughput with 8 worker processes on the machine's 16 cores (CPU policy, issue #15)
+timeout 300 $PY bench/eval_throughput.py --workers 8 --episodes 8 --json "$OUT_DIR/eval_throughput.json" 2>&1 | tail -9
 echo "gpu_check done"

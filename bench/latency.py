@@ -4,15 +4,18 @@
       [--calls 100] [--json out.json]
 
 N = 1024 points, untrained weights (latency does not depend on them), inputs already on the device;
-CUDA is synchronised before every clock read. Two figures per policy, preset and batch B:
+CUDA is synchronised before every clock read. The four variants take turns in 5 rounds of --calls / 5
+calls each, so that a slow spell of a shared machine falls on all of them. Two figures per policy,
+preset and batch B:
 
-- per chunk: one planning call for B environments (median and p90 over --calls calls; chunks/s = B /
+- per chunk: one planning call for B environments (median and p90 over the calls; chunks/s = B /
   median). stamp_stream encodes one new frame per call and updates the pyramid incrementally
   (stamp_ms.models.streaming); stamp_full re-encodes the whole 8-frame window.
 - per env step: what a user waits for in an evaluation. The evaluation's own agent
   (stamp_ms.rollout.PolicyAgent) steps B environments for --calls chunks' worth of steps: every
-  step takes the new frames in (STAMP's streaming update, the baselines' frame window), every n_act-th
-  also plans a chunk; the figure is the mean wall time per step.
+  step takes the new frames in (STAMP's streaming update, here when the env next plans, in an
+  evaluation while the simulators step; the baselines' frame window), every n_act-th also plans a
+  chunk; the figure is the mean wall time per step of a round, median over the rounds.
 
 Targets (issue #15): stamp_stream / flowpolicy <= 0.9 on the CPU and <= 1.0 on a GPU, per chunk and
 per env step, at every preset; dp3 / stamp_stream >= 5 per chunk.
@@ -21,9 +24,11 @@ per env step, at every preset; dp3 / stamp_stream >= 5 per chunk.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -33,6 +38,7 @@ from stamp_ms.models import make_config, make_policy
 from stamp_ms.models.streaming import StreamingPolicy
 from stamp_ms.rollout.agent import PolicyAgent
 
+ROUNDS = 5  # the variants take turns this many times
 VARIANTS = [("stamp_stream", "stamp"), ("stamp_full", "stamp"), ("flowpolicy", "flowpolicy"), ("dp3", "dp3")]
 
 
@@ -50,52 +56,50 @@ def frame_of(w: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
             "past_actions": w["past_actions"], "past_action_mask": w["past_action_mask"]}
 
 
-def time_calls(fn, calls: int, warmup: int, device: str) -> np.ndarray:
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    for k in range(warmup):
-        fn(k)
-    out = []
-    for k in range(warmup, warmup + calls):
-        sync()
-        t0 = time.perf_counter()
-        fn(k)
-        sync()
-        out.append(1e3 * (time.perf_counter() - t0))
-    return np.asarray(out)
-
-
-def chunk_ms(name: str, policy, B: int, args: argparse.Namespace, dev: torch.device) -> np.ndarray:
-    """One planning call per timed call (stamp_stream: one streamed frame and its chunk)."""
+def chunk_call(name: str, policy, B: int, args: argparse.Namespace, dev: torch.device) -> Callable[[], object]:
+    """One planning call per call (stamp_stream: one streamed frame and its chunk), cycling through 8 input windows
+    built before the clock."""
     cfg = policy.cfg
-    inputs = [window(cfg, B, args.num_points, k + 1, dev) for k in range(args.warmup + args.calls)]  # built before the clock
+    inputs = [window(cfg, B, args.num_points, k + 1, dev) for k in range(8)]
+    k = itertools.count()
     if name == "stamp_stream":
         stream = StreamingPolicy(policy, num_envs=B)
         stream.step(frame_of(window(cfg, B, args.num_points, -cfg.obs_horizon + 1, dev)))  # the episodes' first frames (t = 0)
         frames = [frame_of(w) for w in inputs]
-        fn = lambda k: stream.step(frames[k])
-    else:
-        fn = lambda k: policy.predict_action(inputs[k])
-    with torch.inference_mode():
-        return time_calls(fn, args.calls, args.warmup, args.device)
+        return lambda: stream.step(frames[next(k) % 8])
+    return lambda: policy.predict_action(inputs[next(k) % 8])
 
 
-def env_step_ms(name: str, policy, B: int, args: argparse.Namespace, dev: torch.device) -> float:
-    """Mean wall time of PolicyAgent.act for B environments, over --calls chunks' worth of steps after warm-up."""
-    n_act = policy.cfg.n_action_steps
-    steps, warm = args.calls * n_act, args.warmup * n_act
+def env_step_call(name: str, policy, B: int, args: argparse.Namespace, dev: torch.device) -> Callable[[], object]:
+    """One PolicyAgent.act for B environments per call: every call takes the frames in, every n_act-th plans."""
     g = torch.Generator().manual_seed(0)
     obs = [{"point_cloud": torch.rand(B, args.num_points, 3, generator=g).to(dev),
             "agent_pos": torch.rand(B, policy.cfg.state_dim, generator=g).to(dev)} for _ in range(8)]
-    agent = PolicyAgent(policy, B, dev, streaming=name != "stamp_full", max_steps=warm + steps)
+    steps = (args.warmup + args.calls) * policy.cfg.n_action_steps
+    agent = PolicyAgent(policy, B, dev, streaming=name != "stamp_full", max_steps=steps)
     agent.start(range(B), range(B))
-    envs = list(range(B))
-    for k in range(warm):
-        agent.act(obs[k % len(obs)], envs)
-    agent.plan_ms.clear()
-    agent.observe_ms.clear()
-    for k in range(steps):
-        agent.act(obs[k % len(obs)], envs)
-    return (sum(agent.plan_ms) + sum(agent.observe_ms)) / steps
+    envs, k = list(range(B)), itertools.count()
+    return lambda: agent.act(obs[next(k) % 8], envs)
+
+
+def time_rounds(calls: dict[str, Callable[[], object]], per_round: int, rounds: int, warmup: int, device: str) -> dict[str, np.ndarray]:
+    """(rounds, per_round) wall ms of each variant's calls, the variants taking turns round by round, so a slow spell
+    of a shared machine falls on all of them rather than on one."""
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    out = {name: np.zeros((rounds, per_round)) for name in calls}
+    with torch.inference_mode():
+        for fn in calls.values():
+            for _ in range(warmup):
+                fn()
+        for r in range(rounds):
+            for name, fn in calls.items():
+                for i in range(per_round):
+                    sync()
+                    t0 = time.perf_counter()
+                    fn()
+                    sync()
+                    out[name][r, i] = 1e3 * (time.perf_counter() - t0)
+    return out
 
 
 def main() -> int:
@@ -118,20 +122,28 @@ def main() -> int:
     print(f"\n{'preset':<7}{'batch':>6} {'variant':<14}{'chunk ms':>10}{'p90 ms':>9}{'chunks/s':>10}{'env step ms':>13}{'NFE':>5}{'params':>9}")
     for preset in presets:
         for B in args.batch:
+            policies = {}
             for name, policy_name in VARIANTS:
                 torch.manual_seed(0)
-                cfg = make_config(policy_name, preset, num_points=args.num_points)
-                policy = make_policy(cfg).to(dev).eval()
-                ms = chunk_ms(name, policy, B, args, dev)
-                step = float("nan") if args.no_env_step else env_step_ms(name, policy, B, args, dev)
+                policies[name] = make_policy(make_config(policy_name, preset, num_points=args.num_points)).to(dev).eval()
+            per_round = max(1, args.calls // ROUNDS)
+            chunk = time_rounds({n: chunk_call(n, p, B, args, dev) for n, p in policies.items()}, per_round, ROUNDS,
+                                args.warmup, args.device)
+            if not args.no_env_step:  # whole chunks per round: n_act steps per planning call
+                n_act = {n: p.cfg.n_action_steps for n, p in policies.items()}
+                steps = time_rounds({n: env_step_call(n, p, B, args, dev) for n, p in policies.items()}, per_round * max(n_act.values()),
+                                    ROUNDS, args.warmup * max(n_act.values()), args.device)
+            for name, policy in policies.items():
+                ms = chunk[name].ravel()
+                step = float("nan") if args.no_env_step else float(np.median(steps[name].mean(axis=1)))
                 r = {"preset": preset, "batch": B, "variant": name, "chunk_median_ms": float(np.median(ms)),
                      "chunk_p90_ms": float(np.percentile(ms, 90)), "chunks_per_s": 1e3 * B / float(np.median(ms)),
-                     "env_step_ms": step, "n_act": cfg.n_action_steps, "nfe": policy.nfe,
-                     "params": sum(x.numel() for x in policy.parameters()), "calls": args.calls}
+                     "env_step_ms": step, "n_act": policy.cfg.n_action_steps, "nfe": policy.nfe,
+                     "params": sum(x.numel() for x in policy.parameters()), "calls": ms.size}
                 rows.append(r)
                 print(f"{preset:<7}{B:>6} {name:<14}{r['chunk_median_ms']:>10.2f}{r['chunk_p90_ms']:>9.2f}{r['chunks_per_s']:>10.1f}"
                       f"{step:>13.2f}{r['nfe']:>5}{r['params'] / 1e6:>8.1f}M", flush=True)
-                del policy
+            del policies
     limit = 1.0 if args.device.startswith("cuda") else 0.9
     print(f"\nstamp_stream / flowpolicy (target <= {limit}) and dp3 / stamp_stream per chunk (target >= 5):")
     ratios = []
@@ -147,7 +159,8 @@ def main() -> int:
             print(f"  {preset:<6} batch {B:<4} per chunk {chunk:.2f} ({met(chunk)}), per env step {step:.2f} ({met(step)}), "
                   f"dp3 / stream {dp3:.1f} ({'met' if dp3 >= 5 else 'NOT met'})")
     if args.json:
-        write_json_atomic(args.json, {"device": dev_name, "num_points": args.num_points, "rows": rows, "ratios": ratios})
+        write_json_atomic(args.json, {"command": "python bench/latency.py " + " ".join(sys.argv[1:]), "device": dev_name,
+                                      "num_points": args.num_points, "rows": rows, "ratios": ratios})
     return 0
 
 

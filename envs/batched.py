@@ -55,6 +55,7 @@ class BatchedEnv(abc.ABC):
     partial_reset: bool = True  # False: all envs restart together (tasks that rebuild their scene on reset)
     description: str = ""  # what runs the envs, for reports
     restarts: int = 0  # lost workers replaced so far
+    worker_processes: int = 0  # simulator processes that share the machine's cores with the policy
 
     @abc.abstractmethod
     def reset(self, env_ids: Sequence[int], starts: Sequence[EpisodeStart], record: Sequence[bool] | None = None) -> dict[str, torch.Tensor]:
@@ -86,6 +87,7 @@ class WorkerPoolEnv(BatchedEnv):
 
     def __init__(self, spec: RolloutSpec, num_envs: int, step_timeout_s: float = 300.0) -> None:
         self.spec, self.num_envs, self.step_timeout_s = spec, num_envs, step_timeout_s
+        self.worker_processes = num_envs
         self.device = torch.device("cpu")
         self.description = f"{num_envs} worker process(es), one {spec.suite} simulator each"
         self._vec = self._start()

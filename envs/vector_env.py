@@ -10,9 +10,11 @@ the episode it hands it, so which worker runs an episode never changes the episo
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -118,9 +120,32 @@ class PointCloudGymEnv(gym.Env):
         self.env.close()
 
 
+# Math-library thread pools a worker would otherwise size to every core of the machine (or to what the parent
+# process was given: a study stage's OMP_NUM_THREADS is meant for the policy, not for each of its workers).
+WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def single_threaded_children() -> Iterator[None]:
+    """Processes spawned inside start with one thread per math library; the parent's environment is restored after.
+    E workers with pools of C threads on C cores fight each other and the policy: on 2 cores with 2 workers,
+    together with `stamp_ms.rollout.runner.threads_beside`, tiny STAMP's evaluation went from ~38 to ~50 env steps/s."""
+    saved = {k: os.environ.get(k) for k in WORKER_THREAD_VARS}
+    os.environ.update({k: "1" for k in WORKER_THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def make_vector_env(spec: RolloutSpec, num_envs: int) -> AsyncVectorEnv:
-    """`num_envs` spawned workers, each with its own simulator and renderer; autoreset disabled."""
+    """`num_envs` spawned workers, each with its own simulator and renderer, single-threaded; autoreset disabled."""
     if num_envs < 1:
         raise StampError(f"--num-envs must be >= 1, got {num_envs}")
     fns = [functools.partial(PointCloudGymEnv, spec) for _ in range(num_envs)]
-    return AsyncVectorEnv(fns, shared_memory=True, context="spawn", autoreset_mode=AutoresetMode.DISABLED)
+    with single_threaded_children():
+        return AsyncVectorEnv(fns, shared_memory=True, context="spawn", autoreset_mode=AutoresetMode.DISABLED)

@@ -68,3 +68,25 @@ def test_interop_examples_run(reach_dataset, tmp_path, capsys):
     assert "demo_0: 100 steps of 1024 points; 2 training demos" in out
     assert "80 fps; 2 episodes; cloud mean per coordinate" in out
     assert "episodes end at [10, 25]" in out
+
+
+def test_readme_benchmark_tables_are_the_committed_json(tmp_path):
+    """The README's benchmark tables are rendered from docs/results/bench/*.json (scripts/bench_tables.py), and a
+    number changed in the JSON makes the check fail until the tables are rendered again."""
+    import json
+    import subprocess
+    import sys
+
+    script = [sys.executable, str(Path(REPO) / "scripts" / "bench_tables.py")]
+    check = subprocess.run([*script, "--check"], capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+    latency = json.loads((Path(REPO) / "docs/results/bench/latency.json").read_text())
+    latency["rows"][0]["chunk_median_ms"] += 1.0
+    (tmp_path / "latency.json").write_text(json.dumps(latency))
+    readme = tmp_path / "README.md"
+    readme.write_text((Path(REPO) / "README.md").read_text())
+    args = ["--latency", str(tmp_path / "latency.json"), "--readme", str(readme)]
+    stale = subprocess.run([*script, *args, "--check"], capture_output=True, text=True)
+    assert stale.returncode == 1 and "differ" in stale.stderr
+    subprocess.run([*script, *args], check=True, capture_output=True)
+    assert f"{latency['rows'][0]['chunk_median_ms']:.2f}" in readme.read_text()

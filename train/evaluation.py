@@ -29,6 +29,7 @@ from envs.seeding import EVAL_STREAM, episode_seed
 from envs.vector_env import RolloutSpec
 from stamp_ms.models.policy import Policy
 from stamp_ms.rollout import EvalResult, PolicyAgent, run_episodes
+from stamp_ms.rollout.runner import threads_beside
 from stamp_ms.rollout.video import compose_frame, write_video
 
 RUN_TO_LIMIT_SUITES = ("maniskill",)  # episodes ignore success and run to their step limit
@@ -75,8 +76,9 @@ class RolloutEvaluator:
             stop_on_success = not runs_to_limit(self.spec)
         agent = PolicyAgent(policy, self.num_envs, self.device, streaming=streaming, action_low=self.env.action_low,
                             action_high=self.env.action_high, max_steps=self.spec.max_steps)
-        return run_episodes(self.env, agent, eval_seeds(seed, episodes), stop_on_success=stop_on_success,
-                            record=record, keep_actions=keep_actions, progress=progress, desc=desc)
+        with threads_beside(self.env.worker_processes if agent.device.type == "cpu" else 0):
+            return run_episodes(self.env, agent, eval_seeds(seed, episodes), stop_on_success=stop_on_success,
+                                record=record, keep_actions=keep_actions, progress=progress, desc=desc)
 
     def write_videos(self, result: EvalResult, out_dir: str | os.PathLike, fps: int = 20) -> list[Path]:
         """One MP4 per recorded episode: camera image | the policy's point cloud."""

@@ -41,7 +41,7 @@ class PointEncoder(nn.Module):
         self.head = nn.Sequential(nn.Linear(d_in, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:  # (F, N, 3) -> (F, out)
-        return self.head(self.mlp(points).max(dim=1).values)
+        return self.head(self.mlp(points).amax(dim=1))  # amax: the max without its indices (cheaper)
 
 
 class StateEncoder(nn.Module):

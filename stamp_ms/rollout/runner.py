@@ -13,10 +13,12 @@ restarted and the episodes it was running are rerun from their seeds; after
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -92,6 +94,20 @@ class EvalResult:
             "env_steps_per_s": steps / self.wall_s if self.wall_s else 0.0,
             "per_episode": [{k: v for k, v in asdict(e).items() if k != "actions"} for e in eps],
         }
+
+
+@contextlib.contextmanager
+def threads_beside(workers: int) -> Iterator[None]:
+    """The policy's torch threads while `workers` simulator processes share the cores: the cores they leave, at
+    least one (restored after). Threads that outnumber the cores spin against the workers' (see
+    `envs.vector_env.single_threaded_children`); the actions change by float rounding only."""
+    before = torch.get_num_threads()
+    if workers:
+        torch.set_num_threads(max(1, min(before, len(os.sched_getaffinity(0)) - workers)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class EvaluationAborted(StampError):

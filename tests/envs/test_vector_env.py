@@ -1,10 +1,13 @@
 """The gymnasium adapter and the worker-process vector env, on real MetaWorld."""
 
+import multiprocessing as mp
+import os
+
 import numpy as np
 import pytest
 
 from envs import make_env, suite_class
-from envs.vector_env import PointCloudGymEnv, RolloutSpec, make_vector_env
+from envs.vector_env import WORKER_THREAD_VARS, PointCloudGymEnv, RolloutSpec, make_vector_env, single_threaded_children
 from stamp_ms.errors import StampError
 
 SPEC = RolloutSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=5)
@@ -50,3 +53,25 @@ def test_rollout_spec_errors_name_the_problem():
         RolloutSpec.from_collect_config({**SPEC.to_dict(), "suite": "isaac"})
     with pytest.raises(StampError, match="does not say how its environment was built"):
         RolloutSpec.from_collect_config({"suite": "metaworld", "task": "reach-v3", "obs": {"num_points": 64}})
+
+
+def _send_thread_vars(queue) -> None:
+    queue.put({k: os.environ.get(k) for k in WORKER_THREAD_VARS})
+
+
+def test_workers_start_single_threaded_and_the_parent_keeps_its_settings(monkeypatch):
+    """A spawned worker sees one thread per math library, also where the parent has a pool size of its own (a study
+    stage's); the parent's environment is left as it was."""
+    for k in WORKER_THREAD_VARS:
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    with single_threaded_children():
+        worker = ctx.Process(target=_send_thread_vars, args=(queue,))
+        worker.start()
+    try:
+        assert queue.get(timeout=120) == {k: "1" for k in WORKER_THREAD_VARS}
+    finally:
+        worker.join(timeout=30)
+    assert "OMP_NUM_THREADS" not in os.environ and os.environ["MKL_NUM_THREADS"] == "3"

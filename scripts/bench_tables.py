@@ -1,0 +1,83 @@
+"""The README's benchmark tables, rendered from the benchmarks' JSON so that no number is typed by hand.
+
+  python scripts/bench_tables.py [--latency docs/results/bench/latency.json]
+      [--eval docs/results/bench/eval_throughput.json] [--readme README.md] [--check]
+
+Rewrites what stands between `<!-- bench-tables:start -->` and `<!-- bench-tables:end -->` in the
+README from `bench/latency.py --json` and `bench/eval_throughput.py --json` outputs (each carries
+the command that made it). `--check` changes nothing and exits 1 where the README differs (a test runs it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+START, END = "<!-- bench-tables:start -->", "<!-- bench-tables:end -->"
+VARIANTS = ("stamp_stream", "stamp_full", "flowpolicy", "dp3")
+
+
+def latency_tables(d: dict) -> str:
+    rows = {(r["preset"], r["batch"], r["variant"]): r for r in d["rows"]}
+    keys = sorted({(r["preset"], r["batch"]) for r in d["rows"]}, key=lambda k: (["tiny", "small", "paper"].index(k[0]), k[1]))
+    ratio = {(r["preset"], r["batch"]): r for r in d["ratios"]}
+    head = "| preset | batch | " + " | ".join(VARIANTS) + " | stream / flowpolicy |\n|" + " --- |" * (len(VARIANTS) + 3)
+    out = [f"`{d['command']}` on {d['device']}, N = {d['num_points']} points, untrained weights, median of "
+           f"{d['rows'][0]['calls']} calls.", "", "Per action chunk (ms; one planning call for `batch` environments):", "", head]
+    for k in keys:
+        cells = " | ".join(f"{rows[(*k, v)]['chunk_median_ms']:.2f}" for v in VARIANTS)
+        out.append(f"| {k[0]} | {k[1]} | {cells} | {ratio[k]['stream_over_flowpolicy_chunk']:.2f} |")
+    out += ["", "Per executed env step (ms; every frame taken in, a chunk planned every `n_act` steps, through the "
+            "evaluation's agent):", "", head]
+    for k in keys:
+        cells = " | ".join(f"{rows[(*k, v)]['env_step_ms']:.2f}" for v in VARIANTS)
+        out.append(f"| {k[0]} | {k[1]} | {cells} | {ratio[k]['stream_over_flowpolicy_env_step']:.2f} |")
+    return "\n".join(out)
+
+
+def eval_table(d: dict) -> str:
+    out = [f"`{d['command']}` on {d['cpus']} CPUs, {d['suite']}/{d['task']}, {d['workers']} workers:", "",
+           "| measure | env steps/s | plan ms (median) | frame-only ms (median) |", "| --- | --- | --- | --- |"]
+    for r in d["rows"]:
+        plan = f"{r['plan_ms_median']:.2f}" if "plan_ms_median" in r else ""
+        frame = f"{r['observe_ms_median']:.2f}" if "observe_ms_median" in r else ""
+        out.append(f"| {r['what']} | {r['env_steps_per_s']:.1f} | {plan} | {frame} |")
+    ratios = [f"{name} = {d[key]:.2f}" for key, name in (("stamp_over_collection", "STAMP / collection"),
+                                                          ("stamp_over_flowpolicy", "STAMP / FlowPolicy")) if key in d]
+    return "\n".join(out + ["", "; ".join(ratios) + "."] if ratios else out)
+
+
+def render(latency: Path, evaluation: Path) -> str:
+    return "\n\n".join([latency_tables(json.loads(latency.read_text())), eval_table(json.loads(evaluation.read_text()))])
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--latency", type=Path, default=REPO / "docs/results/bench/latency.json")
+    p.add_argument("--eval", type=Path, default=REPO / "docs/results/bench/eval_throughput.json")
+    p.add_argument("--readme", type=Path, default=REPO / "README.md")
+    p.add_argument("--check", action="store_true", help="exit 1 if the README's tables differ from the JSON")
+    args = p.parse_args()
+    text = args.readme.read_text()
+    if START not in text or END not in text:
+        print(f"{args.readme} has no {START} ... {END} block to fill", file=sys.stderr)
+        return 1
+    before, rest = text.split(START, 1)
+    new = f"{before}{START}\n{render(args.latency, args.eval)}\n{END}{rest.split(END, 1)[1]}"
+    if args.check:
+        if new != text:
+            print(f"{args.readme}'s benchmark tables differ from {args.latency} / {args.eval}; "
+                  "run `python scripts/bench_tables.py` and commit", file=sys.stderr)
+            return 1
+        return 0
+    args.readme.write_text(new)
+    print(f"wrote the benchmark tables of {args.readme}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
