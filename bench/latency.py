@@ -13,9 +13,9 @@ preset and batch B:
   (stamp_ms.models.streaming); stamp_full re-encodes the whole 8-frame window.
 - per env step: what a user waits for in an evaluation. The evaluation's own agent
   (stamp_ms.rollout.PolicyAgent) steps B environments for --calls chunks' worth of steps: every
-  step takes the new frames in (STAMP's streaming update, here when the env next plans, in an
-  evaluation while the simulators step; the baselines' frame window), every n_act-th also plans a
-  chunk; the figure is the mean wall time per step of a round, median over the rounds.
+  step takes the new frames in (STAMP's streaming update, the baselines' frame window), every
+  n_act-th also plans a chunk; the figure is the mean wall time per step of a round, median over
+  the rounds.
 
 Targets (issue #15): stamp_stream / flowpolicy <= 0.9 on the CPU and <= 1.0 on a GPU, per chunk and
 per env step, at every preset; dp3 / stamp_stream >= 5 per chunk.
