@@ -28,8 +28,7 @@ from envs.batched import make_batched_env
 from envs.seeding import EVAL_STREAM, episode_seed
 from envs.vector_env import RolloutSpec
 from stamp_ms.models.policy import Policy
-from stamp_ms.rollout import EvalResult, PolicyAgent, run_episodes
-from stamp_ms.rollout.runner import threads_beside
+from stamp_ms.rollout import EvalResult, PolicyAgent, run_episodes, threads_beside
 from stamp_ms.rollout.video import compose_frame, write_video
 
 RUN_TO_LIMIT_SUITES = ("maniskill",)  # episodes ignore success and run to their step limit
