@@ -30,11 +30,13 @@ test-fast: setup
 
 # The whole pipeline on 2 CPU cores in about 10 minutes: collect, train a tiny STAMP (Δt = 0.1 learns in
 # 500 CPU steps where the spec's 0.01 does not), evaluate 20 episodes in 2 worker processes, write the report.
+# The demo keeps stretches of 16 windows: about half the CPU time per step of the default 4, which learns more per
+# step (docs/stretch-study.md).
 DEMO := runs/demo
 demo: setup
 	$(PY) datagen/collect.py --suite metaworld --task button-press --episodes 10 --workers 2 --out $(DEMO)/button-press.h5
 	$(PY) datagen/inspect.py $(DEMO)/button-press.h5 --render $(DEMO)/button-press.png
-	$(PY) train/run.py --data $(DEMO)/button-press.h5 --policy stamp --preset tiny --steps 500 --batch-size 64 \
+	$(PY) train/run.py --data $(DEMO)/button-press.h5 --policy stamp --preset tiny --steps 500 --batch-size 64 --stretch 16 \
 	    --lr 2e-3 --warmup-steps 50 --cfm-delta-t 0.1 --eval-every 6 --rollout-episodes 10 --rollout-envs 2 \
 	    --final-episodes 0 --out $(DEMO)/stamp $(if $(wildcard $(DEMO)/stamp/latest.pt),--resume)
 	$(PY) train/eval.py --ckpt $(DEMO)/stamp/latest.pt --episodes 20 --num-envs 2 --seed 0 \

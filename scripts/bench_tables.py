@@ -15,25 +15,28 @@ import json
 import sys
 from pathlib import Path
 
+from stamp_ms.atomic_files import write_text_atomic
+
 REPO = Path(__file__).resolve().parents[1]
 START, END = "<!-- bench-tables:start -->", "<!-- bench-tables:end -->"
-VARIANTS = ("stamp_stream", "stamp_full", "flowpolicy", "dp3")
 
 
 def latency_tables(d: dict) -> str:
     rows = {(r["preset"], r["batch"], r["variant"]): r for r in d["rows"]}
-    keys = sorted({(r["preset"], r["batch"]) for r in d["rows"]}, key=lambda k: (["tiny", "small", "paper"].index(k[0]), k[1]))
+    # Presets, batches and variants in the order bench/latency.py measured them.
+    keys = list(dict.fromkeys((r["preset"], r["batch"]) for r in d["rows"]))
+    variants = list(dict.fromkeys(r["variant"] for r in d["rows"]))
     ratio = {(r["preset"], r["batch"]): r for r in d["ratios"]}
-    head = "| preset | batch | " + " | ".join(VARIANTS) + " | stream / flowpolicy |\n|" + " --- |" * (len(VARIANTS) + 3)
+    head = "| preset | batch | " + " | ".join(variants) + " | stream / flowpolicy |\n|" + " --- |" * (len(variants) + 3)
     out = [f"`{d['command']}` on {d['device']}, N = {d['num_points']} points, untrained weights, median of "
            f"{d['rows'][0]['calls']} calls.", "", "Per action chunk (ms; one planning call for `batch` environments):", "", head]
     for k in keys:
-        cells = " | ".join(f"{rows[(*k, v)]['chunk_median_ms']:.2f}" for v in VARIANTS)
+        cells = " | ".join(f"{rows[(*k, v)]['chunk_median_ms']:.2f}" for v in variants)
         out.append(f"| {k[0]} | {k[1]} | {cells} | {ratio[k]['stream_over_flowpolicy_chunk']:.2f} |")
     out += ["", "Per executed env step (ms; every frame taken in, a chunk planned every `n_act` steps, through the "
             "evaluation's agent):", "", head]
     for k in keys:
-        cells = " | ".join(f"{rows[(*k, v)]['env_step_ms']:.2f}" for v in VARIANTS)
+        cells = " | ".join(f"{rows[(*k, v)]['env_step_ms']:.2f}" for v in variants)
         out.append(f"| {k[0]} | {k[1]} | {cells} | {ratio[k]['stream_over_flowpolicy_env_step']:.2f} |")
     return "\n".join(out)
 
@@ -74,7 +77,7 @@ def main() -> int:
                   "run `python scripts/bench_tables.py` and commit", file=sys.stderr)
             return 1
         return 0
-    args.readme.write_text(new)
+    write_text_atomic(args.readme, new)
     print(f"wrote the benchmark tables of {args.readme}")
     return 0
 

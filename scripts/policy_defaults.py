@@ -15,6 +15,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
+from stamp_ms.atomic_files import write_text_atomic
 from stamp_ms.data import MinMaxNormalizer
 from stamp_ms.models import POLICIES, PolicyConfig, make_config, make_policy
 from train.trainer import TrainConfig
@@ -93,9 +94,12 @@ NOTES = """\
   1 − ε (spec §6, eq. 14).
 - FlowPolicy's dataset pads `n_action_steps - 1 = 3` steps after an episode (its yaml's
   n_action_steps of 4), which adds one window per episode; DP3 and we have one window per step.
-- Batches: DP3 and FlowPolicy draw 128 independent windows; we draw 8 stretches of 16
-  consecutive windows (frame sharing). Whether that learns as well is issue #9's item 9, open.
-- The MetaWorld crop keeps the table top; DP3 crops away table and floor (issue #9's item 7, open).
+- Batches: DP3 and FlowPolicy draw 128 independent windows; we draw stretches of `stretch`
+  consecutive windows (the row above) that encode their shared frames once. At the same steps,
+  stretches of 4 learned as well as independent windows within noise and stretches of 16 did
+  not (docs/stretch-study.md); `--stretch 1` is DP3's sampling.
+- MetaWorld crop: like DP3's, ours drops the table and the floor, but it is our own box; its
+  points on objects and gripper, before and after, are in docs/metaworld-crop.md.
 """
 
 
@@ -166,7 +170,7 @@ def main() -> int:
         current = DOC.exists() and DOC.read_text() == text
         print(f"{DOC} is {'current' if current else 'out of date: run scripts/policy_defaults.py'}")
         return 0 if current else 1
-    DOC.write_text(text)
+    write_text_atomic(DOC, text)
     print(f"wrote {DOC}")
     return 0
 

@@ -15,14 +15,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests package, which holds the definition
 
+from stamp_ms.atomic_files import write_text_atomic
 from tests.stamp_ms.models.golden import ARTIFACT, all_golden_numbers
 
 
 def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         numbers = all_golden_numbers(Path(tmp))
-    ARTIFACT.parent.mkdir(parents=True, exist_ok=True)
-    ARTIFACT.write_text(json.dumps(numbers, indent=1) + "\n")
+    write_text_atomic(ARTIFACT, json.dumps(numbers, indent=1) + "\n")
     for policy, n in numbers.items():
         print(f"{policy}: losses {', '.join(f'{x:.6g}' for x in n['losses'])}")
     print(f"wrote {ARTIFACT}")

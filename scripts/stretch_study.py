@@ -20,7 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-from stamp_ms.atomic_files import write_json_atomic
+import numpy as np
+
+from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,6 +41,12 @@ def final_metrics(run_dir: Path) -> dict[str, float]:
     speed = [r["train/samples_per_s"] for r in rows if "train/samples_per_s" in r]
     return {"step": last["step"], "val_action_mse": last["eval/val_action_mse"],
             "success_rate": last["eval/success_rate"], "windows_per_s": sorted(speed)[len(speed) // 2]}
+
+
+def wall_seconds(run_dir: Path) -> float:
+    """The run's wall time; NaN for a run finished by an earlier study stopped before it noted the time."""
+    wall = run_dir / "wall_s.txt"
+    return float(wall.read_text()) if wall.exists() else float("nan")
 
 
 def study(args: argparse.Namespace) -> list[dict]:
@@ -61,29 +69,64 @@ def study(args: argparse.Namespace) -> list[dict]:
                          "--lr", "2e-3", "--warmup-steps", str(args.steps // 10), "--cfm-delta-t", "0.1",
                          "--eval-every", "0", "--rollout-episodes", str(args.eval_episodes), "--rollout-envs", "2",
                          "--final-episodes", "0", "--video-episodes", "0", "--out", str(run_dir)], args.out / f"{task}_{run_dir.name}.log")
-                    (run_dir / "wall_s.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+                    write_text_atomic(run_dir / "wall_s.txt", f"{time.perf_counter() - t0:.1f}\n")
                 row = {"task": task, "stretch": stretch, "seed": seed, "eval_episodes": args.eval_episodes,
-                       **final_metrics(run_dir), "wall_s": float((run_dir / "wall_s.txt").read_text())}
+                       **final_metrics(run_dir), "wall_s": wall_seconds(run_dir)}
                 rows.append(row)
                 print(f"{task} stretch {stretch} seed {seed}: held-out MSE {row['val_action_mse']:.4f}, "
                       f"success {row['success_rate']:.2f}, {row['windows_per_s']:.1f} windows/s", flush=True)
     return rows
 
 
+def paired_gap(rows: list[dict], task: str, stretch: int, base: int) -> tuple[float, float, int] | None:
+    """Mean and standard error over seeds of MSE(stretch) - MSE(base): the same seed means the same
+    initial weights and demos, so the per-seed difference is the fair comparison."""
+    by_seed = {r["seed"]: r["val_action_mse"] for r in rows if r["task"] == task and r["stretch"] == base}
+    gaps = np.array([r["val_action_mse"] - by_seed[r["seed"]] for r in rows
+                     if r["task"] == task and r["stretch"] == stretch and r["seed"] in by_seed])
+    if len(gaps) < 2:
+        return None
+    return float(gaps.mean()), float(gaps.std(ddof=1) / np.sqrt(len(gaps))), len(gaps)
+
+
+def successes(rows: list[dict], task: str, stretch: int) -> tuple[int, int]:
+    """Successful and total evaluation episodes over all seeds."""
+    rs = [r for r in rows if r["task"] == task and r["stretch"] == stretch]
+    return round(sum(r["success_rate"] * r["eval_episodes"] for r in rs)), sum(r["eval_episodes"] for r in rs)
+
+
+def success_within_noise(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """b's success rate is not below a's by more than two standard errors of the difference of two rates."""
+    (ka, na), (kb, nb) = a, b
+    pa, pb = ka / na, kb / nb
+    se = np.sqrt(pa * (1 - pa) / na + pb * (1 - pb) / nb)
+    return pb >= pa - 2 * se
+
+
 def table(rows: list[dict], args: argparse.Namespace) -> str:
-    lines = ["| task | stretch | seeds | held-out action MSE | success (EMA) | windows/s | run wall (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    """One row per (task, stretch): means over seeds, and the paired gap to the first stretch (i.i.d. windows
+    when it is 1). A stretch learns as well as that baseline when its MSE gap is at most two standard errors
+    and its success rate is not lower by more than two standard errors."""
+    base = args.stretches[0]
+    lines = ["| task | stretch | seeds | held-out action MSE (mean ± sd) | MSE gap to stretch "
+             f"{base} (mean ± se) | as well as stretch {base} | success (EMA) | windows/s | run wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for task in args.tasks:
         for stretch in args.stretches:
             rs = [r for r in rows if r["task"] == task and r["stretch"] == stretch]
             if not rs:
-                lines.append(f"| {task} | {stretch} | 0 | not run | not run | | |")
+                lines.append(f"| {task} | {stretch} | 0 | not run | | | not run | | |")
                 continue
-            mse = sum(r["val_action_mse"] for r in rs) / len(rs)
-            ok = sum(r["success_rate"] * r["eval_episodes"] for r in rs)
-            n = sum(r["eval_episodes"] for r in rs)
-            lines.append(f"| {task} | {stretch} | {len(rs)} | {mse:.4f} | {ok / n:.2f} ({round(ok)}/{n}) | "
-                         f"{sum(r['windows_per_s'] for r in rs) / len(rs):.1f} | {sum(r['wall_s'] for r in rs) / len(rs):.0f} |")
+            mse = np.array([r["val_action_mse"] for r in rs])
+            sd = f" ± {mse.std(ddof=1):.4f}" if len(rs) > 1 else ""
+            gap = paired_gap(rows, task, stretch, base) if stretch != base else None
+            ok, n = successes(rows, task, stretch)
+            gap_cell, verdict = ("", "") if gap is None else (
+                f"{gap[0]:+.4f} ± {gap[1]:.4f} ({gap[2]} seeds)",
+                "yes" if gap[0] <= 2 * gap[1] and success_within_noise(successes(rows, task, base), (ok, n)) else "no")
+            lines.append(f"| {task} | {stretch} | {len(rs)} | {mse.mean():.4f}{sd} | {gap_cell} | {verdict} | "
+                         f"{ok / n:.2f} ({ok}/{n}) | {sum(r['windows_per_s'] for r in rs) / len(rs):.1f} | "
+                         f"{sum(r['wall_s'] for r in rs) / len(rs):.0f} |")
     return "\n".join(lines)
 
 
@@ -112,7 +155,7 @@ def main() -> int:
         doc = args.markdown.read_text()
         start, end = "<!-- study table: scripts/stretch_study.py -->", "<!-- end study table -->"
         head, rest = doc.split(start)
-        args.markdown.write_text(f"{head}{start}\n{text}\n{end}{rest.split(end)[1]}")
+        write_text_atomic(args.markdown, f"{head}{start}\n{text}\n{end}{rest.split(end)[1]}")
         print(f"wrote {args.markdown}")
     return 0
 

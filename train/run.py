@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=positive_int, default=3000, help="passes over the training windows")
     p.add_argument("--steps", type=positive_int, help="optimiser steps (overrides --epochs)")
     p.add_argument("--batch-size", type=positive_int, default=128, help="windows per global batch (split over torchrun processes)")
-    p.add_argument("--stretch", type=positive_int, default=16, help="consecutive windows per stretch; their frames are encoded once")
+    p.add_argument("--stretch", type=positive_int, default=TrainConfig.stretch,
+                   help="consecutive windows per stretch; their frames are encoded once (1: independent windows, as DP3; docs/stretch-study.md)")
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--warmup-steps", type=int, default=500, help="linear learning-rate warm-up before the cosine decay")
     p.add_argument("--seed", type=int, default=0)

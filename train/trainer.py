@@ -39,6 +39,9 @@ from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
 from stamp_ms.models.consistency_fm import FlowNoise
 
 CKPT_FORMAT = 2  # 2: a point-cloud normaliser in the policy; DP3-protocol baselines (issue #9)
+# The training options that decide the batches and the optimiser's steps: a resume that changed one would not
+# continue the run (the step count and where logs and checkpoints go may change).
+RESUME_FIELDS = ("batch_size", "stretch", "seed", "lr", "betas", "weight_decay", "warmup_steps", "grad_clip", "bf16")
 
 
 @dataclass(frozen=True)
@@ -48,7 +51,9 @@ class TrainConfig:
     epochs: int = 3000
     steps: int | None = None  # overrides epochs
     batch_size: int = 128  # windows per global batch
-    stretch: int = 16  # consecutive windows per stretch (frame sharing)
+    # Consecutive windows per stretch (frame sharing). 4: the longest that learned as well as independent
+    # windows at the same steps in docs/stretch-study.md; 16 learned less.
+    stretch: int = 4
     lr: float = 1e-4
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
@@ -214,6 +219,12 @@ class Trainer:
         if diffs:
             raise StampError(f"{path} was trained with another policy config:\n  " + "\n  ".join(diffs)
                              + "\nResume with the same options, or choose another --out.")
+        run_shaping = lambda tcfg: json.loads(json.dumps({k: tcfg.get(k) for k in RESUME_FIELDS}))  # tuples as lists
+        diffs = config_differences(run_shaping(ck["train_config"]), run_shaping(self.tcfg.to_dict()))
+        if diffs:
+            raise StampError(f"{path} was trained with other training options:\n  " + "\n  ".join(diffs)
+                             + "\nResume with the existing values (a run from before --stretch defaulted to 4 needs "
+                               "--stretch 16), or choose another --out.")
         self.policy.load_state_dict(ck["model"])
         self.ema.load_state_dict(ck["ema"])
         self.opt.load_state_dict(ck["optimizer"])

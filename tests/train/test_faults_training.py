@@ -29,7 +29,7 @@ from train.trainer import TrainConfig, Trainer, load_checkpoint
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
 # small_dataset: one 100-step demo in mask/train; 32-window batches of 16-window stretches: 3 steps per epoch
-TINY = ("--preset", "tiny", "--batch-size", "32", "--eval-every", "0", "--rollout-episodes", "0", "--final-episodes", "0")
+TINY = ("--preset", "tiny", "--batch-size", "32", "--stretch", "16", "--eval-every", "0", "--rollout-episodes", "0", "--final-episodes", "0")
 
 
 def train_cli(*args) -> subprocess.CompletedProcess:
@@ -37,8 +37,8 @@ def train_cli(*args) -> subprocess.CompletedProcess:
 
 
 def make_trainer(data, out, steps: int, trainer_class: type[Trainer] = Trainer, **kw) -> Trainer:
-    tcfg = TrainConfig(data=str(data), out=str(out), steps=steps, batch_size=32, stretch=16, lr=1e-3, warmup_steps=2,
-                       save_every=10**9, eval_every=0, log_every=1, **kw)
+    opts = dict(batch_size=32, stretch=16, lr=1e-3, warmup_steps=2, save_every=10**9, eval_every=0, log_every=1) | kw
+    tcfg = TrainConfig(data=str(data), out=str(out), steps=steps, **opts)
     return trainer_class(tcfg, make_config("stamp", "tiny"), eval_hook=lambda policy, epoch: {})
 
 
@@ -120,7 +120,19 @@ def test_resume_with_another_dataset_is_refused(small_dataset, other_dataset, tm
     assert (out / "latest.pt").read_bytes() == before
     # the same dataset at another path is the same dataset
     moved = damaged_copy(small_dataset, tmp_path / "moved.h5")
-    make_trainer(moved, out, steps=6).load(out / "latest.pt")
+    make_trainer(moved, out, steps=6, lr=TrainConfig.lr, warmup_steps=TrainConfig.warmup_steps).load(out / "latest.pt")  # TINY's
+
+
+def test_resume_with_other_training_options_is_refused(small_dataset, tmp_path):
+    """A resume continues the run, so the options that decide its batches and optimiser steps must match: a run
+    from before --stretch defaulted to 4 is not silently continued with stretches of 4."""
+    out = tmp_path / "run"
+    make_trainer(small_dataset, out, steps=3).train(progress=False)
+    for change, said in (({"stretch": 4}, "stretch: existing 16 vs requested 4"), ({"lr": 2e-3}, "lr: existing 0.001"),
+                         ({"seed": 1}, "seed: existing 0 vs requested 1")):
+        with pytest.raises(StampError, match=r"(?s)other training options:.*" + re.escape(said) + ".*--stretch 16"):
+            make_trainer(small_dataset, out, steps=6, **change).load(out / "latest.pt")
+    make_trainer(small_dataset, out, steps=6, save_every=5).load(out / "latest.pt")  # more steps, other save points
 
 
 # ---- item 9: log lines past the checkpoint after a kill -9 ----------------------------------------

@@ -11,6 +11,7 @@ import pytest
 from stamp_ms.errors import StampError
 from tests.conftest import REPO
 from train.run import build_parser, policy_config
+from train.trainer import TrainConfig
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
@@ -56,4 +57,5 @@ def test_options_build_each_policys_own_preset():
     makefile = (Path(REPO) / "Makefile").read_text()
     line = re.search(r"train/run\.py (.*?)\$\(if", makefile, re.S).group(1).replace("\\\n", " ")
     demo = build_parser().parse_args(line.replace("$(DEMO)", "runs/demo").split() + ["--resume"])
-    assert demo.cfm_delta_t == 0.1 and demo.lr == 2e-3
+    assert demo.cfm_delta_t == 0.1 and demo.lr == 2e-3 and demo.stretch == 16
+    assert parse().stretch == TrainConfig.stretch == 4  # docs/stretch-study.md
