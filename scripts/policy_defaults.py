@@ -78,7 +78,7 @@ REFERENCE: dict[str, tuple[str, str, str, str]] = {
     "eval_every": ("200 (`rollout_every`)", "config/dp3.yaml", SAME, "config/flowpolicy.yaml"),
 }
 DERIVED = {  # rows that are not one field
-    "condition": lambda c: c.cond_dim if c.policy == "stamp" else c.obs_horizon * c.frame_dim,
+    "condition": lambda c: c.cond_dim if c.condition == "memory" else c.obs_horizon * c.frame_dim,
     "normalisers": lambda c: "min/max: " + ", ".join(  # the policy's own normaliser modules (a tiny one: same modules)
         n for n, m in make_policy(make_config(c.policy, "tiny")).named_children() if isinstance(m, MinMaxNormalizer)),
 }

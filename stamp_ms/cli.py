@@ -26,6 +26,16 @@ def fraction(text: str) -> float:
     return v
 
 
+def probability(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
+    return v
+
+
 def require_device(device: str) -> None:
     """Fail early, with what to do, when --device cuda meets a machine without CUDA."""
     if device.startswith("cuda"):

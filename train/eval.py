@@ -68,7 +68,7 @@ def main() -> int:
     meta = {"checkpoint": str(args.ckpt), "weights": "raw" if args.no_ema else "ema", "suite": spec.suite, "task": spec.task,
             "max_steps": spec.max_steps, "episode_end": "step limit" if full else "first success or step limit", "seed": args.seed,
             "policy": policy.cfg.policy, "preset": policy.cfg.preset, "device": args.device,
-            "streaming": policy.is_stamp and not args.no_streaming, "command": " ".join([sys.executable, *sys.argv])}
+            "streaming": policy.uses_memory and not args.no_streaming, "command": " ".join([sys.executable, *sys.argv])}
     with RolloutEvaluator(spec, num_envs, args.device, sim=args.sim) as ev:
         try:
             result = ev.run(policy, args.episodes, args.seed, record=record, stop_on_success=not full,

@@ -26,13 +26,16 @@ if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(
 
 import argparse
 import json
+from dataclasses import fields
 from pathlib import Path
+from typing import Any
 
 from stamp_ms.atomic_files import write_failure, write_json_atomic
-from stamp_ms.cli import positive_int, require_device, run_main
+from stamp_ms.cli import positive_int, probability, require_device, run_main
 from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
 from stamp_ms.models import POLICIES, UNET_PRESETS, PolicyConfig, make_config
+from stamp_ms.models.config import CHOICES
 from stamp_ms.output_lock import exclusive_output
 from train.evaluation import RolloutEvaluator, format_table, rollout_spec
 from train.trainer import TrainConfig, Trainer, checkpoint_dataset
@@ -73,10 +76,21 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-gating", action="store_true", help="fuse read-outs without the gate (f = r)")
     a.add_argument("--no-action-prior", action="store_true", help="no GRU over past actions")
     a.add_argument("--pyramid-variant", choices=["algorithm1", "window3"], default="algorithm1")
-    a.add_argument("--time-index", choices=["absolute", "window"], default="absolute",
-                   help="stamp: the frames' time embedding indexes the episode step, or the step within the window")
-    a.add_argument("--teacher", choices=["ema", "stopgrad", "online"], help="stamp: consistency-FM teacher weights (default ema; "
-                   "flowpolicy's is its online weights with gradient, as FlowPolicy trains)")
+    a.add_argument("--time-index", choices=["absolute", "window", "none"], default="absolute",
+                   help="stamp: the frames' time embedding indexes the episode step, or the step within the window; none: "
+                   "no time embedding, as the baselines")
+    a.add_argument("--teacher", choices=CHOICES["teacher"], help="stamp: consistency-FM teacher θ⁻ (default eval-ema, the "
+                   "evaluation EMA; ema: an EMA of its own with --teacher-decay; stopgrad: the online weights without "
+                   "gradient, as Consistency-FM; online: with gradient, as FlowPolicy trains, flowpolicy's default)")
+    a.add_argument("--teacher-decay", type=float, help=f"stamp, --teacher ema: the teacher EMA's constant decay "
+                   f"(default {PolicyConfig.teacher_decay})")
+    a.add_argument("--inpaint-prob", type=probability, help=f"stamp: probability that a training sample reveals a prefix "
+                   f"of its future actions (default {PolicyConfig.inpaint_prob}; 0: no inpainting, as the baselines)")
+    a.add_argument("--segment-weights", type=float, nargs="+", metavar="W",
+                   help="stamp: λ^i of eq. 15, one weight per consistency-FM segment (default: uniform)")
+    a.add_argument("--policy-set", nargs="+", action="extend", default=[], metavar="FIELD=VALUE",
+                   help="set any PolicyConfig field (stamp_ms/models/config.py), e.g. condition=concat num_points=512 "
+                   "fuse_frame=false; applied last, on any policy (the diagnosis study's ladder uses it)")
     a.add_argument("--cfm-delta-t", type=float, help="consistency-FM time step Δt (spec default 0.01; larger learns faster on short CPU runs)")
     a.add_argument("--inference-steps", type=positive_int, help="NFE for flow policies (default 1), DDIM steps for dp3 (default 10)")
     a.add_argument("--n-act", type=positive_int, help="actions executed per policy call, from a_t on (default 3 for every policy, "
@@ -89,15 +103,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def policy_config(args: argparse.Namespace) -> PolicyConfig:
     """The policy's preset (docs/baselines.md) with the options given; STAMP's ablations refused for the baselines."""
-    overrides = {}
+    overrides: dict[str, Any] = {}
+    stamp_only = {"inpaint_prob": args.inpaint_prob, "teacher_decay": args.teacher_decay,
+                  "cfm_segment_weights": tuple(args.segment_weights) if args.segment_weights else None}
     if args.policy == "stamp":
         overrides.update(obs_horizon=args.history + 1, use_pyramid=not args.no_pyramid, use_gating=not args.no_gating,
                          use_action_prior=not args.no_action_prior, pyramid_variant=args.pyramid_variant,
-                         time_index=args.time_index, teacher=args.teacher or "ema")
+                         **({"time_embedding": False} if args.time_index == "none" else {"time_index": args.time_index}),
+                         **{k: v for k, v in stamp_only.items() if v is not None})
+        if args.teacher:
+            overrides["teacher"] = args.teacher
     elif (args.history != 7 or args.no_pyramid or args.no_gating or args.no_action_prior or args.teacher
-          or args.time_index != "absolute"):
-        raise StampError(f"--history/--no-pyramid/--no-gating/--no-action-prior/--teacher/--time-index are STAMP ablations; "
-                         f"{args.policy} trains as its own repository does (docs/baselines.md)")
+          or args.time_index != "absolute" or any(v is not None for v in stamp_only.values())):
+        raise StampError(f"--history/--no-pyramid/--no-gating/--no-action-prior/--teacher/--teacher-decay/--time-index/"
+                         f"--inpaint-prob/--segment-weights are STAMP ablations; {args.policy} trains as its own repository "
+                         "does (docs/baselines.md); --policy-set changes any field of any policy")
     if args.inference_steps:
         overrides["inference_steps"] = args.inference_steps
     if args.n_act:
@@ -106,7 +126,35 @@ def policy_config(args: argparse.Namespace) -> PolicyConfig:
         if not 0 < args.cfm_delta_t < 0.5:
             raise StampError(f"--cfm-delta-t must be in (0, 0.5), got {args.cfm_delta_t}")
         overrides["cfm_delta_t"] = args.cfm_delta_t
+    overrides.update(parse_field_settings(args.policy_set))
     return make_config(args.policy, args.preset, **overrides)
+
+
+def parse_field_settings(items: list[str]) -> dict[str, Any]:
+    """--policy-set FIELD=VALUE ... -> PolicyConfig overrides, each value read as its field's type
+    (true/false, a number, a comma-separated tuple)."""
+    types = {f.name: str(f.type) for f in fields(PolicyConfig)}
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in types or name == "policy":
+            known = ", ".join(n for n in types if n != "policy")
+            raise StampError(f"--policy-set {item!r}: expected FIELD=VALUE with FIELD one of {known}")
+        kind = types[name]
+        try:
+            if kind == "bool":
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value: Any = text.lower() in ("true", "1")
+            elif "tuple" in kind:
+                element = int if "int" in kind else float
+                value = tuple(element(x) for x in text.split(",") if x)
+            else:
+                value = {"int": int, "float": float}.get(kind, str)(text)
+        except ValueError:
+            raise StampError(f"--policy-set {item!r}: {name} takes a {kind} value, got {text!r}") from None
+        out[name] = value
+    return out
 
 
 def main() -> int:
@@ -146,8 +194,7 @@ def train(args: argparse.Namespace, tcfg: TrainConfig, pcfg: PolicyConfig) -> in
             last = state.history[-1] if state.history else {}
             print(f"trained {trainer.pcfg.policy}/{trainer.pcfg.preset} for {state.step} steps ({state.epoch} epochs); "
                   f"last evaluation {json.dumps(last)}; checkpoints in {args.out}")
-            if evaluator is not None:
-                write_results(trainer, evaluator, args)
+            write_results(trainer, evaluator, args)
     finally:
         if evaluator is not None:
             evaluator.close()
@@ -177,19 +224,22 @@ def make_evaluator(args: argparse.Namespace) -> RolloutEvaluator | None:
     return RolloutEvaluator(spec, min(args.rollout_envs, max(args.rollout_episodes, args.final_episodes)), args.device)
 
 
-def write_results(trainer: Trainer, evaluator: RolloutEvaluator, args: argparse.Namespace) -> None:
-    """results.json: the paper-style best-5 mean beside a large-sample number of the final EMA weights."""
+def write_results(trainer: Trainer, evaluator: RolloutEvaluator | None, args: argparse.Namespace) -> None:
+    """results.json: the held-out action error along training, and with rollouts the paper-style best-5 mean beside a
+    large-sample number of the final EMA weights."""
     evals = [h for h in trainer.state.history if "success_rate" in h]
     best = sorted(evals, key=lambda h: h["success_rate"], reverse=True)[:5]
-    results = {"policy": trainer.pcfg.policy, "preset": trainer.pcfg.preset, "suite": evaluator.spec.suite, "task": evaluator.spec.task,
-               "seed": args.seed, "steps": trainer.state.step, "epochs": trainer.state.epoch}
+    results = {"policy": trainer.pcfg.policy, "preset": trainer.pcfg.preset, "suite": trainer.info.suite, "task": trainer.info.task,
+               "seed": args.seed, "steps": trainer.state.step, "epochs": trainer.state.epoch,
+               "held_out": [{"step": h["step"], "epoch": h["epoch"], "val_action_mse": h["val_action_mse"]}
+                            for h in trainer.state.history if "val_action_mse" in h]}
     if evals:
         results["paper_style"] = {
             "success_rate": sum(h["success_rate"] for h in best) / len(best),
             "definition": f"mean of the best {len(best)} of {len(evals)} evaluations during training (EMA weights); optimistic",
             "episodes_per_evaluation": args.rollout_episodes, "evaluations": len(evals),
             "best": [{"step": h["step"], "epoch": h["epoch"], "success_rate": h["success_rate"]} for h in best]}
-    if args.final_episodes:
+    if evaluator is not None and args.final_episodes:
         res = evaluator.run(trainer.ema.model, args.final_episodes, args.seed, record=range(args.video_episodes), desc="final evaluation")
         summary = res.summary()
         videos = evaluator.write_videos(res, args.out / "videos")

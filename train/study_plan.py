@@ -4,11 +4,14 @@ Each stage is one of the three command-line programs with the options the study 
 study run equals running them by hand (`Stage.shell`). The file's `[collect]`, `[train]` and `[eval]`
 tables hold those programs' long options without the dashes (`batch-size = 64`; `true` is a bare flag);
 a sub-table named after a suite or a policy (`[train.stamp]`, `[collect.adroit]`) applies to it only.
+A `[variants.NAME]` table names a policy (`policy = "stamp"`) and train options of its own on top of those;
+`[study] policies` may list variants beside policies, and a variant's runs go under its name (an ablation
+ladder, studies/stamp-diagnosis.toml).
 Options the study sets itself per stage (paths, task, policy, seed) are refused in the file.
 Layout under the study's folder (paths in commands are relative to it):
 
   data/<suite>/<task>.h5                       collect
-  runs/<suite>/<task>/<policy>/seed<k>/        train (latest.pt, results.json, ...) and eval (eval.json)
+  runs/<suite>/<task>/<policy or variant>/seed<k>/        train (latest.pt, results.json, ...) and eval (eval.json)
   logs/<stage id>.log                          each stage's output
   started/<stage id>.json, done/<stage id>.json  the settings a stage began and finished with (train/study_stages.py)
 """
@@ -87,8 +90,9 @@ class StudyConfig:
 
     name: str
     groups: list[Group]
-    policies: list[str]
+    policies: list[str]  # policies and variant names
     seeds: list[int]
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)  # name -> {"policy": ..., train options}
     collect: dict[str, Any] = field(default_factory=dict)
     train: dict[str, Any] = field(default_factory=dict)
     eval: dict[str, Any] = field(default_factory=dict)
@@ -101,6 +105,13 @@ class StudyConfig:
     @property
     def tasks(self) -> list[tuple[str, str]]:
         return [(g.suite, t) for g in self.groups for t in g.tasks]
+
+    def arm(self, name: str) -> tuple[str, dict[str, Any]]:
+        """A listed policy or variant -> (its policy, the train options it adds)."""
+        if name in self.variants:
+            v = dict(self.variants[name])
+            return v.pop("policy"), v
+        return name, {}
 
     @property
     def num_runs(self) -> int:
@@ -117,7 +128,7 @@ def load_study(path: str | Path) -> StudyConfig:
     except tomllib.TOMLDecodeError as e:
         raise StampError(f"{path} is not valid TOML: {e}") from None
     head = raw.get("study", {})
-    _refuse_unknown(path, "", set(raw), {"study", "groups", "collect", "train", "eval"})
+    _refuse_unknown(path, "", set(raw), {"study", "groups", "collect", "train", "eval", "variants"})
     _refuse_unknown(path, "[study]", set(head), STUDY_KEYS)
     for g in raw.get("groups", []):
         _refuse_unknown(path, "[[groups]]", set(g), GROUP_KEYS)
@@ -129,14 +140,19 @@ def load_study(path: str | Path) -> StudyConfig:
         cfg = StudyConfig(name=head.get("name", path.stem), groups=groups, policies=list(head["policies"]),
                           seeds=[int(s) for s in head["seeds"]], collect=raw.get("collect", {}), train=raw.get("train", {}),
                           eval=raw.get("eval", {}), description=head.get("description", ""), budget=head.get("budget", ""),
-                          retries=int(head.get("retries", 1)), device=head.get("device", "auto"), source=text)
+                          retries=int(head.get("retries", 1)), device=head.get("device", "auto"), source=text,
+                          variants=raw.get("variants", {}))
     except KeyError as e:
         raise StampError(f"{path}: missing {e.args[0]!r} ([study] needs policies and seeds; each [[groups]] name, suite and tasks)") from None
     if not cfg.tasks or not cfg.policies or not cfg.seeds:
         raise StampError(f"{path}: a study needs at least one [[groups]] with tasks, one policy and one seed")
-    bad = [p for p in cfg.policies if p not in POLICIES] + [g.suite for g in groups if g.suite not in SUITES]
+    for name, v in cfg.variants.items():
+        if not isinstance(v, dict) or v.get("policy") not in POLICIES or name in POLICIES:
+            raise StampError(f"{path}: [variants.{name}] needs policy = one of {', '.join(POLICIES)} (and a name that is not a policy's)")
+    bad = [p for p in cfg.policies if p not in POLICIES and p not in cfg.variants] + [g.suite for g in groups if g.suite not in SUITES]
     if bad:
-        raise StampError(f"{path}: unknown policy or suite {bad} (policies: {', '.join(POLICIES)}; suites: {', '.join(SUITES)})")
+        raise StampError(f"{path}: unknown policy, variant or suite {bad} (policies: {', '.join(POLICIES)}; variants: "
+                         f"{', '.join(cfg.variants) or 'none'}; suites: {', '.join(SUITES)})")
     if cfg.device not in ("auto", "cpu", "cuda"):
         raise StampError(f"{path}: [study] device must be auto, cpu or cuda, got {cfg.device!r}")
     if cfg.retries < 0:
@@ -153,11 +169,13 @@ def _refuse_unknown(path: Path, where: str, keys: set[str], known: set[str]) -> 
         raise StampError(f"{path}: unknown {where + ' ' if where else ''}key(s) {sorted(keys - known)}; known: {', '.join(sorted(known))}")
 
 
-def options_for(section: dict[str, Any], kind: str, *keys: str) -> dict[str, Any]:
-    """A section's plain options, then those of its sub-tables named by `keys` (a suite, a policy) on top."""
+def options_for(section: dict[str, Any], kind: str, *keys: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A section's plain options, then those of its sub-tables named by `keys` (a suite, a policy), then `extra`
+    (a variant's) on top."""
     opts = {k: v for k, v in section.items() if not isinstance(v, dict)}
     for k in keys:
         opts.update(section.get(k, {}))
+    opts.update(extra or {})
     bad = RESERVED[kind] & set(opts)
     if bad:
         raise StampError(f"[{kind}] sets {sorted(bad)}, which the study sets per stage; remove them")
@@ -205,11 +223,12 @@ def plan_stages(cfg: StudyConfig, device: str) -> list[Stage]:
         collect = Stage(f"collect-{suite}-{task}", "collect", f"collect {suite}/{task}", tuple(c_argv), stage_settings("collect", c),
                         num_cpus=float(c.workers))
         stages.append(collect)
-        for policy in cfg.policies:
-            t_opts = to_argv(options_for(cfg.train, "train", suite, policy))
+        for arm in cfg.policies:
+            policy, variant = cfg.arm(arm)
+            t_opts = to_argv(options_for(cfg.train, "train", suite, policy, extra=variant))
             e_opts = to_argv(options_for(cfg.eval, "eval", suite, policy))
             for seed in cfg.seeds:
-                run, key, label = run_dir(suite, task, policy, seed), run_key(suite, task, policy, seed), f"{suite}/{task} {policy} seed {seed}"
+                run, key, label = run_dir(suite, task, arm, seed), run_key(suite, task, arm, seed), f"{suite}/{task} {arm} seed {seed}"
                 t_argv = ["--data", data, "--policy", policy, "--seed", str(seed), "--out", run, "--final-episodes", "0", *t_opts,
                           *(["--device", "cuda"] if gpu else [])]
                 t = parse_argv("train", t_argv, f"stage train {label}")

@@ -14,6 +14,7 @@ import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
+from stamp_ms.source_version import stage_commits
 from train.study_plan import StudyConfig, load_study, run_dir, run_key
 from train.study_stages import read_json
 
@@ -80,9 +81,8 @@ def read_cells(out: Path, cfg: StudyConfig) -> list[Cell]:
                     ev = read_json(run / "eval.json")
                     if ev.get("complete"):
                         c.final_ema, c.final_episodes = ev["success_rate"], ev["episodes"]
-                    if not c.problem and (c.paper_style is None or c.final_ema is None):
-                        c.problem = "missing: " + ("not trained" if not results else "no final evaluation" if c.final_ema is None
-                                                   else "no rollout evaluation during training")
+                    if not c.problem and (not results or c.final_ema is None):  # no rollouts in training: no paper-style number
+                        c.problem = "missing: " + ("not trained" if not results else "no final evaluation")
                     cells.append(c)
     return cells
 
@@ -242,7 +242,8 @@ def write_report(out: Path, folder: Path | None = None) -> tuple[str, list[Path]
 
     cfg = load_study(out / "study.toml")
     cells = read_cells(out, cfg)
-    md, rows = render(cfg, cells, stage_time(out))
+    commits = stage_commits(out)
+    md, rows = render(cfg, cells, stage_time(out) + (f"; code: {', '.join(commits)}" if commits else ""))
     folder = folder or out / "report"
     folder.mkdir(parents=True, exist_ok=True)
     files = [write_text_atomic(folder / "table.md", md), write_text_atomic(folder / "table.csv", rows)]

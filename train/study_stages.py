@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.source_version import source_commit
 from stamp_ms.worker_lifetime import die_with_parent
 from train.study_plan import STAGE_PROGRAMS, Stage, parse_argv, stage_settings
 
@@ -128,7 +129,7 @@ def execute(stage: Stage, out: str, attempts: int, *upstream: dict[str, Any]) ->
             inputs = {need: read_json(record_path(need, out)).get("finished") for need in stage.needs}
             write_json_atomic(record_path(stage.id, out), {
                 "settings": stage.settings, "argv": list(stage.argv), "command": stage.shell, "inputs": inputs,
-                "wall_s": round(wall, 1), "attempts": attempt, "finished": datetime.now().isoformat(timespec="microseconds")})
+                "wall_s": round(wall, 1), "attempts": attempt, "commit": source_commit(), "finished": datetime.now().isoformat(timespec="microseconds")})
             return {**result, "status": "done", "wall_s": wall, "attempts": attempt}
     lines = log.read_text(errors="replace").replace("\r", "\n").splitlines()  # progress bars redraw with \r
     tail = [line for line in lines if line.strip()][-3:]

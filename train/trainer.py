@@ -38,7 +38,8 @@ from stamp_ms.learning_curve import plot_learning_curve
 from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
 from stamp_ms.models.consistency_fm import FlowNoise
 
-CKPT_FORMAT = 2  # 2: a point-cloud normaliser in the policy; DP3-protocol baselines (issue #9)
+CKPT_FORMAT = 3  # 2: a point-cloud normaliser in the policy; DP3-protocol baselines (issue #9). 3: the condition
+# switch and the teacher's own EMA (issue #23; what format 2 called teacher "ema" is "eval-ema")
 # The training options that decide the batches and the optimiser's steps: a resume that changed one would not
 # continue the run (the step count and where logs and checkpoints go may change).
 RESUME_FIELDS = ("batch_size", "stretch", "seed", "lr", "betas", "weight_decay", "warmup_steps", "grad_clip", "bf16")
@@ -139,6 +140,8 @@ class Trainer:
         torch.manual_seed(tcfg.seed)  # initial weights
         self.policy = make_policy(pcfg, *norms).to(self.device)
         self.ema = EMA(self.policy, pcfg.ema_power, pcfg.ema_max_decay)
+        # teacher "ema": the consistency teacher's own EMA, apart from the evaluation weights
+        self.teacher_ema = EMA(self.policy, decay=pcfg.teacher_decay) if pcfg.teacher == "ema" and pcfg.generator == "cfm" else None
         self.model = DistributedDataParallel(self.policy) if self.world > 1 else self.policy
         self.opt = torch.optim.AdamW(self.policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
         self.batches = EpochBatches(len(self.dataset), tcfg.batch_size // tcfg.stretch, tcfg.seed, self.rank, self.world)
@@ -180,6 +183,7 @@ class Trainer:
             "dataset": self.checkpoint_dataset(),
             "model": self.policy.state_dict(),
             "ema": self.ema.state_dict(),
+            **({"teacher_ema": self.teacher_ema.state_dict()} if self.teacher_ema is not None else {}),
             "optimizer": self.opt.state_dict(),
             "scheduler": self.sched.state_dict(),
             "state": asdict(self.state),
@@ -227,6 +231,8 @@ class Trainer:
                                "--stretch 16), or choose another --out.")
         self.policy.load_state_dict(ck["model"])
         self.ema.load_state_dict(ck["ema"])
+        if self.teacher_ema is not None:
+            self.teacher_ema.load_state_dict(ck["teacher_ema"])
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
         self.state = TrainState(**ck["state"])
@@ -323,6 +329,8 @@ class Trainer:
                 self.opt.step()
                 self.sched.step()
                 self.ema.update(self.policy)
+                if self.teacher_ema is not None:
+                    self.teacher_ema.update(self.policy)
                 st.step += 1
                 st.batch_in_epoch += 1
                 n_log += N
@@ -366,8 +374,9 @@ class Trainer:
 
     def model_loss(self, batch: dict[str, torch.Tensor], noise: FlowNoise) -> tuple[torch.Tensor, dict[str, Any]]:
         """The loss through `self.model`: the policy itself, or its DDP wrapper (Policy.forward is compute_loss)."""
-        teacher = self.ema.model if self.pcfg.teacher == "ema" and self.pcfg.generator == "cfm" else None
-        return self.model(batch, noise, teacher)
+        teachers = {"eval-ema": self.ema, "ema": self.teacher_ema}
+        ema = teachers.get(self.pcfg.teacher) if self.pcfg.generator == "cfm" else None
+        return self.model(batch, noise, ema.model if ema is not None else None)
 
     def evaluate(self) -> dict[str, float]:
         if self.rank != 0:
@@ -417,29 +426,42 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
                          "it could run code. stamp-ms checkpoints never do; use one written by train/run.py.") from e
     except Exception as e:  # torch raises several types for a damaged file
         raise StampError(f"{p} is not a readable checkpoint ({type(e).__name__}: {e}); it may be truncated") from e
-    if not isinstance(ck, dict) or ck.get("format") not in (1, CKPT_FORMAT) or "policy_config" not in ck:
+    if not isinstance(ck, dict) or ck.get("format") not in (1, 2, CKPT_FORMAT) or "policy_config" not in ck:
         raise StampError(f"{p} is not a stamp-ms checkpoint (format {CKPT_FORMAT})")
     return migrate_checkpoint(ck, p)
 
 
 def migrate_checkpoint(ck: dict[str, Any], path: Path) -> dict[str, Any]:
-    """An older checkpoint in the current format, as robomimic's `update_config` does, where that is exact; else refused.
+    """An older checkpoint in the current format, as robomimic's `update_config` does, where that is exact; else refused."""
+    if ck["format"] == 1:
+        ck = _format1_to_2(ck, path)
+    if ck["format"] == 2:
+        ck = _format2_to_3(ck)
+    return ck
 
-    Format 1 had no point-cloud normaliser and built the baselines another way (a fuse layer, a horizon from a_t).
+
+def _format1_to_2(ck: dict[str, Any], path: Path) -> dict[str, Any]:
+    """Format 1 had no point-cloud normaliser and built the baselines another way (a fuse layer, a horizon from a_t).
     A format-1 stamp is exact in format 2: an identity point normaliser (low -1, high 1) and the new config fields at
     their defaults compute what it computed. A format-1 dp3 / flowpolicy is not the published baseline and its weights
     do not fit the current one: it is refused."""
-    if ck["format"] == CKPT_FORMAT:
-        return ck
     policy = ck["policy_config"].get("policy")
     if policy != "stamp":
         raise StampError(f"{path} is a format-1 {policy} checkpoint, written before {policy} followed its own repository "
                          "(per-frame features concatenated, a horizon from a_{t-1}, 512 points, point normalisation); "
                          "its weights do not fit the current model. Retrain it with train/run.py.")
     identity = {"point_norm.low": -torch.ones(3), "point_norm.high": torch.ones(3)}
-    config = PolicyConfig.from_dict(ck["policy_config"]).to_dict()  # the new fields at their (format-1) defaults
-    return {**ck, "format": CKPT_FORMAT, "policy_config": config, "model": {**ck["model"], **identity},
-            "ema": {**ck["ema"], "model": {**ck["ema"]["model"], **identity}}}
+    return {**ck, "format": 2, "model": {**ck["model"], **identity}, "ema": {**ck["ema"], "model": {**ck["ema"]["model"], **identity}}}
+
+
+def _format2_to_3(ck: dict[str, Any]) -> dict[str, Any]:
+    """Format 2's teacher "ema" was the evaluation EMA ("eval-ema" now), and the policy's name chose its condition
+    (stamp the memory, the baselines the concatenated tokens): both written out, the weights unchanged, exact."""
+    config = dict(ck["policy_config"])
+    if config.get("teacher") == "ema":
+        config["teacher"] = "eval-ema"
+    config.setdefault("condition", "memory" if config.get("policy") == "stamp" else "concat")
+    return {**ck, "format": 3, "policy_config": PolicyConfig.from_dict(config).to_dict()}  # new fields at their defaults
 
 
 def policy_from_checkpoint(path: str | os.PathLike, use_ema: bool = True) -> tuple[Policy, dict[str, Any]]:

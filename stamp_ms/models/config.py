@@ -16,6 +16,9 @@ from stamp_ms.data.window_dataset import WindowConfig
 from stamp_ms.errors import StampError
 
 POLICIES = ("stamp", "flowpolicy", "dp3")
+CHOICES: dict[str, tuple[str, ...]] = {"pyramid_variant": ("algorithm1", "window3"), "condition": ("memory", "concat"),
+                                       "teacher": ("eval-ema", "ema", "stopgrad", "online"), "generator": ("cfm", "ddim"),
+                                       "time_index": ("absolute", "window")}
 UNET_PRESETS: dict[str, tuple[int, ...]] = {
     "paper": (512, 1024, 2048),  # ~255M parameters, as DP3 and FlowPolicy
     "small": (128, 256, 384),
@@ -43,9 +46,12 @@ class PolicyConfig:
     state_dims: tuple[int, ...] = (64, 64)
     token_dim: int = 128  # D_o
     fuse_frame: bool = True  # Linear + LayerNorm over [z_pc, z_s] -> D_o; off: the two features concatenated (DP3)
-    time_embedding: bool = True  # time-index embedding added to both branches
+    time_embedding: bool = True  # time-index embedding added to both branches (train/run.py --time-index none: off)
     time_index: str = "absolute"  # absolute episode step, or "window": steps relative to the window (ablation, spec §6)
     max_episode_steps: int = 1000  # range of the sinusoidal embedding
+    # how the frames become the generator's condition: "memory" is STAMP's (pyramid, gated fusion, prior and the
+    # conditioning MLP, spec §2-4, each part a switch below); "concat" the baselines' (the T_o tokens concatenated)
+    condition: str = "memory"
     # memory pyramid (spec §2)
     use_pyramid: bool = True
     pyramid_variant: str = "algorithm1"  # or "window3"
@@ -66,7 +72,14 @@ class PolicyConfig:
     cfm_delta_t: float = 1e-2
     cfm_alpha: float = 1e-5
     cfm_eps: float = 1e-2
-    teacher: str = "ema"  # ema | stopgrad | online
+    # The teacher theta^- of eq. 15: "eval-ema" the evaluation EMA below (power 0.75, max 0.9999), "ema" an EMA of its
+    # own with the constant `teacher_decay`, "stopgrad" the online weights without gradient (Consistency-FM's code),
+    # "online" the online weights with gradient through both branches (FlowPolicy's code).
+    teacher: str = "eval-ema"
+    # "ema" only: a target network's decay as consistency models use one (Song et al. 2023 train with mu up to 0.95);
+    # Consistency-FM's own code (losses.py) takes its target under no_grad from the online weights: decay 0, "stopgrad"
+    teacher_decay: float = 0.95
+    cfm_segment_weights: tuple[float, ...] = ()  # lambda^i of eq. 15, one per segment (by the segment of t); (): uniform
     inpaint_prob: float = 0.25
     inference_steps: int = 1  # NFE for cfm; DDIM inference steps for dp3
     # DDIM (dp3)
@@ -94,16 +107,24 @@ class PolicyConfig:
             raise StampError(f"unknown policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
         if self.preset not in UNET_PRESETS:
             raise StampError(f"unknown preset {self.preset!r}; choose one of {', '.join(UNET_PRESETS)}")
-        if self.policy == "stamp" and self.use_pyramid:
+        if self.condition == "memory" and self.use_pyramid:
             L0 = self.history_len
             if L0 < 3 or L0 % 2 == 0:
                 raise StampError(f"the memory pyramid needs an odd history L_0 >= 3 (7 -> 5 -> 3 -> 1); got L_0 = {L0} "
                                  f"(obs_horizon {self.obs_horizon}). Use --history 3, 5 or 7.")
-        choices = {"pyramid_variant": ("algorithm1", "window3"), "teacher": ("ema", "stopgrad", "online"),
-                   "generator": ("cfm", "ddim"), "time_index": ("absolute", "window")}
-        for name, allowed in choices.items():
+        for name, allowed in CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise StampError(f"{name} must be {' or '.join(allowed)}, got {getattr(self, name)!r}")
+        memory_parts = [name for name in ("use_pyramid", "use_gating", "use_action_prior") if getattr(self, name)]
+        if self.condition == "concat" and memory_parts:
+            raise StampError(f"{', '.join(memory_parts)} are parts of the memory condition; with condition 'concat' "
+                             "(the frames' tokens concatenated) switch them off")
+        if not 0.0 <= self.teacher_decay < 1.0:
+            raise StampError(f"teacher_decay (--teacher-decay) must be in [0, 1), got {self.teacher_decay}")
+        weights = self.cfm_segment_weights
+        if weights and (len(weights) != self.cfm_segments or not all(w >= 0 for w in weights) or not any(weights)):
+            raise StampError(f"cfm_segment_weights (--segment-weights) needs {self.cfm_segments} weights >= 0, not all 0, one per "
+                             f"segment (K = cfm_segments); got {list(weights)}")
         if not 0 <= self.horizon_past < self.action_horizon:
             raise StampError(f"horizon_past must be in 0..action_horizon-1 ({self.action_horizon - 1}), got {self.horizon_past}")
         future = self.action_horizon - self.horizon_past
@@ -135,7 +156,7 @@ class PolicyConfig:
 
 # DP3 and FlowPolicy as their repositories train them (spec §7): 2 frames whose per-frame point and state features are
 # concatenated, a horizon of 4 from a_{t-1}, 512 points, no time embedding, memory, gating, prior or inpainting.
-_BASELINE: dict[str, Any] = dict(obs_horizon=2, past_actions=0, horizon_past=1, num_points=512, fuse_frame=False,
+_BASELINE: dict[str, Any] = dict(obs_horizon=2, past_actions=0, horizon_past=1, num_points=512, fuse_frame=False, condition="concat",
                                  time_embedding=False, use_pyramid=False, use_gating=False, use_action_prior=False,
                                  inpaint_prob=0.0)
 POLICY_PRESETS: dict[str, dict[str, Any]] = {

@@ -5,7 +5,8 @@ K segments with edges linspace(0, 1, K+1); the segment end s is taken from t.
   student  v_t = nu_theta(t, x_t, cond),      f_t = x_t + (s - t) v_t
   teacher  v_r = nu_teacher(r, x_r, cond'),   f_r = x_r + (s - r) v_r   (r = min(t + dt, 1))
            when r reaches s, f_r is the true point s a_1 + (1 - s) a_0
-  L = mean |f_t - f_r|^2 + alpha mean |v_t - v_r|^2 (velocity term only where r < s)
+  L = mean lambda^i |f_t - f_r|^2 + alpha mean |v_t - v_r|^2 (velocity term only where r < s; lambda^i the weight
+      of t's segment i, eq. 15, uniform by default)
 Hybrid inpainting reveals a prefix of the future actions with probability p.
 The network sees flow time as t * 99. The loss is formed in fp32 even under bf16
 autocast: f_t - f_r is a difference of O(1) terms that should agree to O(dt).
@@ -53,6 +54,14 @@ def segment_end(t: torch.Tensor, segments: int) -> torch.Tensor:
     return torch.ceil(t * segments).clamp(1, segments) / segments
 
 
+def segment_weight(cfg: PolicyConfig, s: torch.Tensor) -> torch.Tensor | float:
+    """lambda^i of each sample, i the segment that ends at s (cfg.cfm_segment_weights; 1 where none are given)."""
+    if not cfg.cfm_segment_weights:
+        return 1.0
+    index = (s * cfg.cfm_segments).round().long() - 1
+    return torch.tensor(cfg.cfm_segment_weights, dtype=torch.float32, device=s.device)[index]
+
+
 def cfm_loss(cfg: PolicyConfig, a1: torch.Tensor, noise: FlowNoise, student: VelocityFn, teacher: VelocityFn) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss over the hidden (not revealed) entries. `teacher` runs under no_grad unless cfg.teacher == 'online'
     (FlowPolicy: the online weights, with gradient through both branches)."""
@@ -78,7 +87,7 @@ def cfm_loss(cfg: PolicyConfig, a1: torch.Tensor, noise: FlowNoise, student: Vel
     # Per-sample means over the hidden entries, then the batch mean: so the loss of a batch split
     # over DDP ranks averages to the loss of the whole batch.
     hidden = (~reveal).to(a1.dtype).expand_as(a1)
-    consistency = (((f_t - f_r) ** 2 * hidden).sum((1, 2)) / hidden.sum((1, 2)).clamp_min(1.0)).mean()
+    consistency = (segment_weight(cfg, s) * ((f_t - f_r) ** 2 * hidden).sum((1, 2)) / hidden.sum((1, 2)).clamp_min(1.0)).mean()
     vel_mask = hidden * (~at_end).to(a1.dtype)
     velocity = (((v_t - v_r) ** 2 * vel_mask).sum((1, 2)) / vel_mask.sum((1, 2)).clamp_min(1.0)).mean()
     loss = consistency + cfg.cfm_alpha * velocity

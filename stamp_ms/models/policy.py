@@ -1,9 +1,11 @@
 """The policy: STAMP, FlowPolicy or DP3 from one config, with one interface.
 
     frames -> FrameEncoder -> tokens (B, T_o, frame_dim)
-      stamp:      o_now = last token; MemoryPyramid(history) -> read-outs -> GatedFusion -> c_mem
+      condition "memory" (stamp): o_now = last token; MemoryPyramid(history) -> read-outs -> GatedFusion -> c_mem
                   [ + ActionPrior(past actions) ] -> conditioning MLP -> cond (B, D_c)
-      dp3 / flowpolicy: cond = the T_o = 2 tokens (64-d point + 64-d state feature each) concatenated: 256-d
+      condition "concat" (dp3 / flowpolicy): cond = the T_o = 2 tokens (64-d point + 64-d state feature each) concatenated: 256-d
+    The policy's name picks only its preset: the network follows the config's switches, so a stamp config with every
+    part switched off builds and trains FlowPolicy exactly (the diagnosis study's check of the shared code).
     cond -> ConditionalUnet1D -> consistency flow matching (stamp, flowpolicy) or DDIM (dp3)
          -> H actions a_{t-P} .. a_{t-P+H-1} (P = horizon_past; baselines 1, as DP3's action_pred)
 
@@ -52,8 +54,8 @@ class Policy(nn.Module):
         self.state_norm = state_norm or MinMaxNormalizer(cfg.state_dim)
         self.point_norm = point_norm or MinMaxNormalizer(3)
         self.encoder = FrameEncoder(cfg)
-        self.is_stamp = cfg.policy == "stamp"
-        if self.is_stamp:
+        self.uses_memory = cfg.condition == "memory"
+        if self.uses_memory:
             self.pyramid = MemoryPyramid(cfg) if cfg.use_pyramid else None
             n_readouts = self.pyramid.num_levels + 1 if self.pyramid else 1
             self.fusion = GatedFusion(cfg.frame_dim, n_readouts, cfg.cond_dim, cfg.use_gating)
@@ -94,7 +96,7 @@ class Policy(nn.Module):
 
     def condition_from_tokens(self, tokens: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, T_o, frame_dim) window tokens -> the generator's condition."""
-        if not self.is_stamp:
+        if not self.uses_memory:
             return tokens.flatten(1)
         o_now, history = tokens[:, -1], tokens[:, :-1]
         banks = self.pyramid(history) if self.pyramid is not None else [history]
@@ -118,8 +120,8 @@ class Policy(nn.Module):
 
     def compute_loss(self, batch: dict[str, torch.Tensor], noise: FlowNoise | None = None,
                      teacher: "Policy | None" = None) -> tuple[torch.Tensor, dict[str, Any]]:
-        """Loss of one batch over the whole horizon (batch["actions"]: the H targets); `teacher` is the EMA policy
-        (cfg.teacher == 'ema'), else ignored."""
+        """Loss of one batch over the whole horizon (batch["actions"]: the H targets); `teacher` is the EMA policy that
+        cfg.teacher names ('eval-ema': the evaluation EMA, 'ema': the teacher's own EMA), else ignored."""
         a1 = self.action_norm.normalize(batch["actions"])
         noise = noise if noise is not None else self.draw_noise(a1.shape[0])
         cond = self.condition(batch)
@@ -127,9 +129,9 @@ class Policy(nn.Module):
             loss = ddim_loss(self.scheduler, a1, noise.a0, noise.u, lambda x, t: self.unet(x, t, cond))
             return loss, {"loss": loss.item()}
         student = self.velocity(cond)
-        if self.cfg.teacher == "ema":
+        if self.cfg.teacher in ("eval-ema", "ema"):
             if teacher is None:
-                raise ValueError("teacher='ema' needs the EMA policy passed as `teacher`")
+                raise ValueError(f"teacher={self.cfg.teacher!r} needs its EMA policy passed as `teacher`")
             with torch.no_grad():
                 teacher_fn = teacher.velocity(teacher.condition(batch))
         elif self.cfg.teacher == "stopgrad":

@@ -28,8 +28,8 @@ from stamp_ms.models.policy import Policy, window_position
 
 class StreamingPolicy:
     def __init__(self, policy: Policy, num_envs: int) -> None:
-        if not policy.is_stamp:
-            raise ValueError(f"streaming applies to stamp; {policy.cfg.policy} sees {policy.cfg.obs_horizon} frames and needs no cache")
+        if not policy.uses_memory:
+            raise ValueError(f"streaming applies to the memory condition (stamp); {policy.cfg.policy} ({policy.cfg.condition}) sees {policy.cfg.obs_horizon} frames and needs no cache")
         self.policy = policy.eval()
         self.num_envs = num_envs
         self.relative = policy.cfg.time_index == "window"

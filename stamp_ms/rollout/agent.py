@@ -46,7 +46,7 @@ class PolicyAgent:
         self.action_low = torch.as_tensor(action_low, dtype=torch.float32, device=self.device)
         self.action_high = torch.as_tensor(action_high, dtype=torch.float32, device=self.device)
         self.num_envs = num_envs
-        self.stream = StreamingPolicy(self.policy, num_envs) if policy.is_stamp and streaming else None
+        self.stream = StreamingPolicy(self.policy, num_envs) if policy.uses_memory and streaming else None
         E, n_act = num_envs, c.n_action_steps
         # host-side counters: which env needs a chunk never depends on tensor values
         self.t = np.zeros(E, dtype=np.int64)  # episode step of the next frame

@@ -46,12 +46,15 @@ def test_options_build_each_policys_own_preset():
     assert (fp.teacher, fp.inpaint_prob, fp.n_action_steps, fp.horizon_past) == ("online", 0.0, 3, 1)
     stamp = policy_config(parse("--teacher", "stopgrad", "--time-index", "window", "--n-act", "4"))
     assert (stamp.teacher, stamp.time_index, stamp.n_action_steps) == ("stopgrad", "window", 4)
-    assert policy_config(parse()).teacher == "ema"
+    assert policy_config(parse()).teacher == "eval-ema"
     for extra in (("--teacher", "ema"), ("--time-index", "window")):
         with pytest.raises(StampError, match="ablations"):
             policy_config(parse("--policy", "flowpolicy", *extra))
     with pytest.raises(StampError, match="n_action_steps"):
         policy_config(parse("--policy", "dp3", "--n-act", "4"))
+    for extra in (("--inpaint-prob", "0"), ("--teacher-decay", "0.9"), ("--segment-weights", "1", "2")):
+        with pytest.raises(StampError, match="ablations"):
+            policy_config(parse("--policy", "flowpolicy", *extra))
     args = parse("--grad-clip", "1.0", "--bf16")
     assert args.grad_clip == 1.0 and args.bf16 and parse().grad_clip is None and not parse().bf16
     makefile = (Path(REPO) / "Makefile").read_text()
@@ -59,3 +62,23 @@ def test_options_build_each_policys_own_preset():
     demo = build_parser().parse_args(line.replace("$(DEMO)", "runs/demo").split() + ["--resume"])
     assert demo.cfm_delta_t == 0.1 and demo.lr == 2e-3 and demo.stretch == 16
     assert parse().stretch == TrainConfig.stretch == 4  # docs/stretch-study.md
+
+
+def test_issue23_switches_and_field_settings():
+    """Issue #23: the teacher's own EMA, time index none, inpainting and lambda^i as options; --policy-set reads each
+    field as its type and refuses what is not a field or not of its type."""
+    parse = lambda *a: build_parser().parse_args(["--data", "x.h5", *a])
+    s = policy_config(parse("--teacher", "ema", "--teacher-decay", "0.9", "--time-index", "none", "--inpaint-prob", "0",
+                            "--segment-weights", "1", "3"))
+    assert (s.teacher, s.teacher_decay, s.time_embedding, s.inpaint_prob, s.cfm_segment_weights) == ("ema", 0.9, False, 0.0, (1.0, 3.0))
+    s = policy_config(parse("--policy-set", "condition=concat", "num_points=512", "fuse_frame=false", "--no-pyramid",
+                            "--no-gating", "--no-action-prior", "--policy-set", "point_dims=32,64"))
+    assert (s.condition, s.num_points, s.fuse_frame, s.point_dims) == ("concat", 512, False, (32, 64))
+    for bad, match in ((("--policy-set", "num_points=many"), "int"), (("--policy-set", "colour=red"), "FIELD=VALUE"),
+                       (("--policy-set", "policy=dp3"), "FIELD=VALUE"), (("--policy-set", "fuse_frame=maybe"), "bool"),
+                       (("--policy-set", "condition=concat"), "memory condition"), (("--segment-weights", "1"), "one per segment"),
+                       (("--teacher-decay", "1.5"), "teacher_decay")):
+        with pytest.raises(StampError, match=match):
+            policy_config(parse(*bad))
+    with pytest.raises(SystemExit):
+        parse("--inpaint-prob", "1.5")

@@ -88,7 +88,7 @@ def test_every_policy_has_one_interface(policy):
     cfg = tiny(policy)
     p = make_policy(cfg)
     b = fake_window(cfg)
-    loss, logs = p.compute_loss(b, teacher=make_policy(cfg) if cfg.teacher == "ema" else None)
+    loss, logs = p.compute_loss(b, teacher=make_policy(cfg) if cfg.teacher in ("eval-ema", "ema") else None)
     loss.backward()
     assert torch.isfinite(loss) and "loss" in logs
     a = p.predict_action(b)
@@ -101,10 +101,11 @@ def test_presets_are_each_policys_own_protocol():
     """Spec §7 / DP3's dp3.yaml and metaworld_*.yaml / FlowPolicy's flowpolicy.py (docs/baselines.md)."""
     stamp, fp, dp3 = (make_config(p) for p in ("stamp", "flowpolicy", "dp3"))
     assert (stamp.action_horizon, stamp.horizon_past, stamp.n_action_steps, stamp.num_points) == (4, 0, 3, 1024)
-    assert (stamp.teacher, stamp.inpaint_prob, stamp.fuse_frame, stamp.time_index) == ("ema", 0.25, True, "absolute")
+    assert (stamp.teacher, stamp.inpaint_prob, stamp.fuse_frame, stamp.time_index) == ("eval-ema", 0.25, True, "absolute")
+    assert (stamp.condition, stamp.cfm_segment_weights) == ("memory", ())
     for base in (fp, dp3):  # horizon 4 = a_{t-1} .. a_{t+2}, n_obs_steps 2, executes action_pred[:, 1:4]
         assert (base.obs_horizon, base.action_horizon, base.horizon_past, base.n_action_steps) == (2, 4, 1, 3)
-        assert (base.num_points, base.fuse_frame, base.past_actions, base.inpaint_prob) == (512, False, 0, 0.0)
+        assert (base.num_points, base.fuse_frame, base.past_actions, base.inpaint_prob, base.condition) == (512, False, 0, 0.0, "concat")
         assert not (base.time_embedding or base.use_pyramid or base.use_gating or base.use_action_prior)
     assert (fp.generator, fp.teacher, fp.inference_steps) == ("cfm", "online", 1)
     assert (dp3.generator, dp3.inference_steps, dp3.ddim_train_steps) == ("ddim", 10, 100)

@@ -1,0 +1,242 @@
+"""The STAMP diagnosis (studies/stamp-diagnosis.toml): its tables, learning curves and the decision rule, applied.
+
+  python scripts/stamp_diagnosis.py runs/study-diagnosis [--markdown docs/results/stamp-diagnosis.md] [--figures DIR]
+
+Reads each run of the study's folder (results.json: the held-out action MSE after epochs 2, 4, ..., 10;
+eval.json: the final EMA weights' successes) and applies the rule that docs/results/stamp-diagnosis.md
+declared before the runs: the check that STAMP's code path reproduces FlowPolicy, the first ladder rung
+that drops, and the teacher / Δt and time-index winners. A verdict whose runs are not all finished is
+"pending", never drawn from part of them. With --markdown the tables replace the text between the
+doc's markers; --figures writes the learning curves (PNG).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms.source_version import stage_commits
+from train.study_plan import StudyConfig, load_study, run_dir
+from train.study_stages import read_json
+
+LADDER = ["r00-flowpolicy", "r01-stamp-path", "r02-teacher", "r03-condition", "r04-horizon", "r05-history", "r06-points",
+          "r07-time", "r08-pyramid", "r09-gates", "r10-prior", "r11-inpaint"]
+TEACHERS = {"r11-inpaint": ("eval-ema", 0.1), "t-ema-dt0.1": ("ema", 0.1), "t-online-dt0.1": ("online", 0.1),
+            "t-stopgrad-dt0.1": ("stopgrad", 0.1), "t-evalema-dt0.01": ("eval-ema", 0.01), "t-ema-dt0.01": ("ema", 0.01),
+            "t-online-dt0.01": ("online", 0.01), "t-stopgrad-dt0.01": ("stopgrad", 0.01)}
+TODAY_TEACHER = "t-evalema-dt0.01"  # STAMP's default before the study: the evaluation EMA at the spec's Δt 0.01
+TIMES = {"t-online-dt0.1": "absolute", "time-window": "window", "time-none": "none"}
+TODAY_TIME = "t-online-dt0.1"
+RELATIVE_MSE_DROP = 0.10  # a held-out MSE rise counts only beyond 2 se and 10 % of the rung before
+START, END = "<!-- diagnosis tables: scripts/stamp_diagnosis.py -->", "<!-- end diagnosis tables -->"
+
+
+@dataclass
+class Run:
+    variant: str
+    task: str
+    seed: int
+    curve: list[tuple[int, float]] = field(default_factory=list)  # (step, held-out MSE)
+    successes: int | None = None
+    episodes: int = 0
+
+    @property
+    def mse(self) -> float | None:
+        return self.curve[-1][1] if self.curve else None
+
+    @property
+    def complete(self) -> bool:
+        return self.mse is not None and self.successes is not None
+
+
+def read_runs(out: Path, cfg: StudyConfig) -> dict[str, list[Run]]:
+    runs: dict[str, list[Run]] = {v: [] for v in cfg.policies}
+    for suite, task in cfg.tasks:
+        for variant in cfg.policies:
+            for seed in cfg.seeds:
+                folder = out / run_dir(suite, task, variant, seed)
+                r = Run(variant, task, seed)
+                r.curve = [(h["step"], h["val_action_mse"]) for h in read_json(folder / "results.json").get("held_out", [])]
+                ev = read_json(folder / "eval.json")
+                if ev.get("complete"):
+                    r.successes, r.episodes = ev["successes"], ev["episodes"]
+                runs[variant].append(r)
+    return runs
+
+
+def complete(runs: list[Run]) -> bool:
+    return bool(runs) and all(r.complete for r in runs)
+
+
+def pooled(runs: list[Run]) -> tuple[int, int]:
+    return sum(r.successes or 0 for r in runs if r.complete), sum(r.episodes for r in runs if r.complete)
+
+
+def success_drop(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """b's pooled success rate is below a's by more than two standard errors of the difference of two rates."""
+    (ka, na), (kb, nb) = a, b
+    pa, pb = ka / na, kb / nb
+    return pb < pa - 2 * math.sqrt(pa * (1 - pa) / na + pb * (1 - pb) / nb)
+
+
+def paired_gap(a: list[Run], b: list[Run]) -> tuple[float, float]:
+    """Mean and standard error over (task, seed) of MSE(b) - MSE(a): the same task and seed share demos and noise."""
+    by_key = {(r.task, r.seed): r.mse for r in a}
+    gaps = [r.mse - by_key[(r.task, r.seed)] for r in b]
+    return statistics.fmean(gaps), statistics.stdev(gaps) / math.sqrt(len(gaps)) if len(gaps) > 1 else math.inf
+
+
+def mse_drop(a: list[Run], b: list[Run]) -> bool:
+    gap, se = paired_gap(a, b)
+    return gap > 2 * se and gap > RELATIVE_MSE_DROP * statistics.fmean(r.mse for r in a)
+
+
+def shared_code_check(runs: dict[str, list[Run]]) -> str:
+    """r01 (FlowPolicy written out on the stamp policy) must give r00's numbers: the same MSE curve and successes."""
+    a, b = runs.get("r00-flowpolicy", []), runs.get("r01-stamp-path", [])
+    if not (complete(a) and complete(b)):
+        return "pending"
+    same = all(ra.successes == rb.successes and len(ra.curve) == len(rb.curve)
+               and all(abs(x[1] - y[1]) <= 1e-6 * max(1.0, abs(x[1])) for x, y in zip(ra.curve, rb.curve)) for ra, rb in zip(a, b))
+    return "reproduced" if same else "DIFFERS: the stamp code path does not reproduce FlowPolicy; no other verdict holds"
+
+
+def ladder_verdicts(runs: dict[str, list[Run]]) -> list[tuple[str, str]]:
+    """Per rung from r02 on: 'drops' (success or MSE, against the rung before), 'same', or 'pending'."""
+    out = []
+    for before, rung in zip(LADDER[1:], LADDER[2:]):
+        a, b = runs.get(before, []), runs.get(rung, [])
+        if not (complete(a) and complete(b)):
+            out.append((rung, "pending"))
+            continue
+        why = [w for w, dropped in (("success", success_drop(pooled(a), pooled(b))), ("held-out MSE", mse_drop(a, b))) if dropped]
+        out.append((rung, f"drops ({' and '.join(why)})" if why else "same"))
+    return out
+
+
+def winner(runs: dict[str, list[Run]], candidates: list[str], today: str) -> tuple[str, str]:
+    """(the chosen candidate, why): the tie set is every candidate whose pooled success is not below the best one's by
+    more than 2 se; the winner is the tie set's lowest mean held-out MSE; today's default stays if it is in the tie
+    set and its paired MSE gap to the winner is within 2 se."""
+    if not all(complete(runs.get(c, [])) for c in candidates):
+        return "pending", f"{sum(complete(runs.get(c, [])) for c in candidates)} of {len(candidates)} candidates finished"
+    best = max(candidates, key=lambda c: pooled(runs[c])[0] / pooled(runs[c])[1])
+    ties = [c for c in candidates if not success_drop(pooled(runs[best]), pooled(runs[c]))]
+    win = min(ties, key=lambda c: statistics.fmean(r.mse for r in runs[c]))
+    if today in ties and win != today:
+        gap, se = paired_gap(runs[win], runs[today])
+        if gap <= 2 * se:
+            return today, f"today's default is in the tie set {ties} and within 2 se of {win} in MSE ({gap:+.4f} ± {se:.4f})"
+    return win, f"tie set on success {ties}; lowest mean held-out MSE in it"
+
+
+def cell(runs: list[Run]) -> tuple[str, str, str]:
+    done = [r for r in runs if r.complete]
+    if not done:
+        return "not run", "", ""
+    mse = [r.mse for r in done]
+    k, n = pooled(done)
+    return (f"{statistics.fmean(mse):.4f}" + (f" ± {statistics.stdev(mse):.4f}" if len(mse) > 1 else ""),
+            f"{k}/{n} ({100 * k / n:.0f} %)", f"{len(done)} of {len(runs)}")
+
+
+def per_task(runs: list[Run], tasks: list[str]) -> str:
+    parts = []
+    for t in tasks:
+        rs = [r for r in runs if r.task == t and r.complete]
+        parts.append(f"{sum(r.successes for r in rs)}/{sum(r.episodes for r in rs)}" if rs else "–")
+    return " · ".join(parts)
+
+
+def tables(runs: dict[str, list[Run]], cfg: StudyConfig, commit: str) -> str:
+    tasks = [t for _, t in cfg.tasks]
+    verdicts = dict(ladder_verdicts(runs))
+    lines = [f"Code the finished stages ran at: {commit}. Per variant: {len(tasks)} tasks × {len(cfg.seeds)} seeds; MSE is the "
+             "final held-out action MSE (mean ± sd over runs), success the final EMA weights' pooled episodes.", "",
+             f"**Shared code (r01 = r00):** {shared_code_check(runs)}", "",
+             f"| rung | held-out MSE | success | per task ({', '.join(tasks)}) | runs | against the rung before |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for rung in LADDER:
+        mse, succ, n = cell(runs.get(rung, []))
+        lines.append(f"| {rung} | {mse} | {succ} | {per_task(runs.get(rung, []), tasks)} | {n} | {verdicts.get(rung, '')} |")
+    first = next((r for r, v in ladder_verdicts(runs) if v.startswith("drops")), None)
+    pending = any(v == "pending" for _, v in ladder_verdicts(runs))
+    lines += ["", f"**First rung that drops:** {first or ('none yet (rungs pending)' if pending else 'none')}"
+              + (" (rungs before it all finished)" if first and not pending else "")]
+    for title, grid, today, label in (("Teacher and Δt (STAMP r11 otherwise)", TEACHERS, TODAY_TEACHER, lambda v: "%s, Δt %g" % TEACHERS[v]),
+                                      ("Time index (online teacher, Δt 0.1)", TIMES, TODAY_TIME, lambda v: TIMES[v])):
+        choice, why = winner(runs, list(grid), today)
+        lines += ["", f"### {title}", "", "| variant | setting | held-out MSE | success | per task | runs |", "| --- | --- | --- | --- | --- | --- |"]
+        for v in grid:
+            mse, succ, n = cell(runs.get(v, []))
+            lines.append(f"| {v}{' (today)' if v == today else ''} | {label(v)} | {mse} | {succ} | {per_task(runs.get(v, []), tasks)} | {n} |")
+        lines += ["", f"**Rule's choice:** {choice if choice == 'pending' else label(choice)} ({why})"]
+    inpaint = verdicts.get("r11-inpaint", "pending")
+    lines += ["", f"**Inpainting:** r11 against r10 {inpaint}: "
+              + ("pending" if inpaint == "pending" else "the default becomes 0" if inpaint.startswith("drops") else "the default 0.25 stays")]
+    return "\n".join(lines)
+
+
+def plot_curves(runs: dict[str, list[Run]], cfg: StudyConfig, path: Path, variants: list[str], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for _, t in cfg.tasks]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for v in variants:
+            curves = [r.curve for r in runs.get(v, []) if r.task == task and r.curve]
+            if not curves:
+                continue
+            steps = [s for s, _ in curves[0]]
+            mean = [statistics.fmean(c[i][1] for c in curves if len(c) > i) for i in range(len(steps))]
+            ax.plot(steps, mean, marker="o", ms=3, label=v)
+        ax.set(title=task, xlabel="optimiser step", ylabel="held-out action MSE (mean over seeds)", yscale="log")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("out", type=Path, help="the study's folder (train/study.py run ... --out)")
+    p.add_argument("--markdown", type=Path, help="replace the tables between the markers of this doc")
+    p.add_argument("--figures", type=Path, help="write ladder.png and teacher.png here")
+    args = p.parse_args()
+    study_file = args.out / "study.toml"
+    if not study_file.is_file():
+        print(f"error: {args.out} holds no study.toml: give the --out folder of train/study.py run", file=sys.stderr)
+        return 2
+    cfg = load_study(study_file)
+    runs = read_runs(args.out, cfg)
+    text = tables(runs, cfg, ", ".join(stage_commits(args.out)) or "none finished")
+    print(text)
+    if args.figures:
+        plot_curves(runs, cfg, args.figures / "ladder.png", LADDER, "STAMP diagnosis: the ladder from FlowPolicy (r00) to STAMP (r11)")
+        plot_curves(runs, cfg, args.figures / "teacher.png", list(TEACHERS) + list(TIMES)[1:], "STAMP: teacher, Δt and time index")
+        print(f"wrote {args.figures / 'ladder.png'}, {args.figures / 'teacher.png'}")
+    if args.markdown:
+        doc = args.markdown.read_text()
+        if START not in doc or END not in doc:
+            print(f"error: {args.markdown} lacks the markers {START} ... {END}", file=sys.stderr)
+            return 2
+        head, rest = doc.split(START)
+        write_text_atomic(args.markdown, f"{head}{START}\n{text}\n{END}{rest.split(END)[1]}")
+        print(f"wrote {args.markdown}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
