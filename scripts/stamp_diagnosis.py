@@ -164,10 +164,14 @@ def tables(runs: dict[str, list[Run]], cfg: StudyConfig, commit: str) -> str:
     for rung in LADDER:
         mse, succ, n = cell(runs.get(rung, []))
         lines.append(f"| {rung} | {mse} | {succ} | {per_task(runs.get(rung, []), tasks)} | {n} | {verdicts.get(rung, '')} |")
-    first = next((r for r, v in ladder_verdicts(runs) if v.startswith("drops")), None)
-    pending = any(v == "pending" for _, v in ladder_verdicts(runs))
-    lines += ["", f"**First rung that drops:** {first or ('none yet (rungs pending)' if pending else 'none')}"
-              + (" (rungs before it all finished)" if first and not pending else "")]
+    order = ladder_verdicts(runs)
+    first = next((i for i, (_, v) in enumerate(order) if v.startswith("drops")), None)
+    pending_before = any(v == "pending" for _, v in order[:first])  # all rungs when none drops
+    if first is None:
+        found = "none yet (rungs pending)" if pending_before else "none"
+    else:
+        found = order[first][0] + (" so far: a rung before it is pending" if pending_before else "")
+    lines += ["", f"**First rung that drops:** {found}"]
     for title, grid, today, label in (("Teacher and Δt (STAMP r11 otherwise)", TEACHERS, TODAY_TEACHER, lambda v: "%s, Δt %g" % TEACHERS[v]),
                                       ("Time index (online teacher, Δt 0.1)", TIMES, TODAY_TIME, lambda v: TIMES[v])):
         choice, why = winner(runs, list(grid), today)

@@ -3,6 +3,7 @@
   python train/study.py run studies/cpu.toml --out runs/study-cpu           # a local Ray inside this process
   python train/study.py run studies/paper.toml --out /shared/study --address auto   # join a running Ray cluster
   python train/study.py report runs/study-cpu                               # tables, CSV and charts of what finished
+  python train/study.py keep runs/study-cpu --to results/study-cpu           # what finished, without checkpoints
 
 Stages are Ray tasks with the CPUs (and on a cluster with GPUs, the GPU) they use: collect once per task,
 train per (task, policy, seed), a final evaluation of each run's EMA weights. Each stage is the command
@@ -35,7 +36,7 @@ from stamp_ms.errors import StampError
 from stamp_ms.output_lock import exclusive_output
 from train.study_plan import Stage, StudyConfig, load_study, plan_stages
 from train.study_report import write_report
-from train.study_stages import execute, state_on_disk
+from train.study_stages import execute, keep_finished, state_on_disk
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: all cores)")
     r.add_argument("--dashboard", action="store_true", help="start the Ray dashboard (local Ray) and print its address")
     r.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    k = sub.add_parser("keep", help="copy what finished, without checkpoints, into a folder that a later run continues")
+    k.add_argument("out", type=Path, help="the study's folder (--out of `run`)")
+    k.add_argument("--to", type=Path, required=True, help="where to copy it (to continue: copy it to a new --out and `run` there)")
     t = sub.add_parser("report", help="Table I, CSV and bar charts from a study's folder")
     t.add_argument("out", type=Path, help="the study's folder (--out of `run`)")
     t.add_argument("--to", type=Path, help="write table.md, table.csv and the charts here (default OUT/report)")
@@ -63,6 +67,15 @@ def main() -> int:
         md, files = write_report(args.out, args.to)
         print(md)
         print("wrote " + ", ".join(str(f) for f in files))
+        return 0
+    if args.command == "keep":
+        if not (args.out / "study.toml").is_file():
+            raise StampError(f"{args.out} holds no study.toml: give the --out folder of `train/study.py run`")
+        stages = plan_stages(load_study(args.out / "study.toml"), "cpu")
+        kept = keep_finished(stages, args.out, args.to)
+        size = sum(f.stat().st_size for f in args.to.rglob("*") if f.is_file())
+        print(f"kept {len(kept)} of {len(stages)} stages (their records and small outputs, no checkpoints): "
+              f"{size / 2**20:.1f} MiB in {args.to}")
         return 0
     if args.address and (args.num_cpus or args.dashboard):
         raise StampError("--num-cpus and --dashboard apply to the local Ray; a cluster's are set by `ray start` "

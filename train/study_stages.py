@@ -65,12 +65,41 @@ def outputs_valid(stage: Stage, out: Path) -> bool:
         if stage.kind == "train":
             run = out / argv_value(stage, "--out")
             r = json.loads((run / "results.json").read_text())
-            return (run / "latest.pt").is_file() and r["policy"] == argv_value(stage, "--policy") \
-                and r["seed"] == int(argv_value(stage, "--seed"))
+            # the checkpoint's only reader is the run's evaluation: once that is complete, a kept study (`keep`) has none
+            checkpoint = (run / "latest.pt").is_file() or read_json(run / "eval.json").get("complete", False)
+            return checkpoint and r["policy"] == argv_value(stage, "--policy") and r["seed"] == int(argv_value(stage, "--seed"))
         r = json.loads((out / argv_value(stage, "--json")).read_text())
         return bool(r.get("complete")) and r.get("seed") == int(argv_value(stage, "--seed"))
     except Exception:  # missing, corrupt (DatasetError, JSON) or another run's: not valid
         return False
+
+
+def small_outputs(stage: Stage) -> list[str]:
+    """What a finished stage made that the study's numbers need, without checkpoints (paths relative to the study)."""
+    if stage.kind == "collect":
+        return [argv_value(stage, "--out")]
+    if stage.kind == "train":
+        run = argv_value(stage, "--out")
+        return [f"{run}/results.json", f"{run}/metrics.jsonl"]
+    return [argv_value(stage, "--json")]
+
+
+def keep_finished(stages: list[Stage], out: Path, to: Path) -> list[Stage]:
+    """Copy the study file, and each done stage's record and small outputs, from `out` into `to`: a study folder
+    without checkpoints or logs that a later `run` continues (copy it to a new --out) instead of starting again."""
+    import shutil
+
+    kept = []
+    to.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(out / "study.toml", to / "study.toml")
+    for stage in stages:
+        if state_on_disk(stage, out)[0] != "done":
+            continue
+        for rel in [f"done/{stage.id}.json", *small_outputs(stage)]:
+            (to / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(out / rel, to / rel)
+        kept.append(stage)
+    return kept
 
 
 def state_on_disk(stage: Stage, out: Path) -> tuple[str, str]:

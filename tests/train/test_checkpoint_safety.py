@@ -44,13 +44,20 @@ def test_eval_cli_refuses_a_payload(hostile):
     assert not marker.exists()
 
 
+def older_config(cfg) -> dict:
+    """A config as format 2 wrote it: no condition, teacher_decay or segment weights; its teacher "ema" was the evaluation EMA."""
+    return {**{k: v for k, v in cfg.to_dict().items() if k not in ("condition", "teacher_decay", "cfm_segment_weights")},
+            "teacher": "ema" if cfg.teacher == "eval-ema" else cfg.teacher}
+
+
 def format1_checkpoint(path, policy: str):
     """A checkpoint as format 1 wrote it: no point normaliser, no horizon_past / fuse_frame / time_index fields."""
     from stamp_ms.models import make_config, make_policy
 
     cfg = make_config(policy, "tiny", num_points=32, **({"n_action_steps": 4} if policy == "stamp" else {}))
     weights = {k: v for k, v in make_policy(cfg).state_dict().items() if not k.startswith("point_norm.")}
-    config = {k: v for k, v in cfg.to_dict().items() if k not in ("horizon_past", "fuse_frame", "time_index")}
+    config = {**older_config(cfg), "teacher": "ema"}
+    config = {k: v for k, v in config.items() if k not in ("horizon_past", "fuse_frame", "time_index")}
     torch.save({"format": 1, "policy_config": config, "model": weights, "ema": {"model": weights, "step": 3},
                 "dataset": {"config": {}}, "state": {"step": 3}}, path)
     return weights
@@ -61,7 +68,8 @@ def test_a_format1_stamp_checkpoint_migrates_exactly(tmp_path):
 
     weights = format1_checkpoint(tmp_path / "old.pt", "stamp")
     policy, ck = policy_from_checkpoint(tmp_path / "old.pt")
-    assert ck["format"] == CKPT_FORMAT == 2 and ck["policy_config"]["time_index"] == "absolute"
+    assert ck["format"] == CKPT_FORMAT == 3 and ck["policy_config"]["time_index"] == "absolute"
+    assert (ck["policy_config"]["teacher"], ck["policy_config"]["condition"]) == ("eval-ema", "memory")
     assert policy.cfg.n_action_steps == 4 and policy.cfg.horizon_past == 0
     assert all(torch.equal(policy.state_dict()[k], v) for k, v in weights.items())
     x = torch.randn(5, 32, 3) * 3
@@ -75,3 +83,19 @@ def test_a_format1_baseline_checkpoint_is_refused_with_what_to_do(tmp_path):
     torch.save({"format": 7, "policy_config": {}}, tmp_path / "future.pt")
     with pytest.raises(StampError, match="not a stamp-ms checkpoint"):
         load_checkpoint(tmp_path / "future.pt")
+
+
+@pytest.mark.parametrize("policy", ["stamp", "flowpolicy", "dp3"])
+def test_a_format2_checkpoint_migrates_exactly(tmp_path, policy):
+    """Issue #23: format 2's teacher "ema" was the evaluation EMA and the policy's name chose its condition; format 3
+    writes both out, and the weights load unchanged into the same network."""
+    from stamp_ms.models import make_config, make_policy
+    from train.trainer import policy_from_checkpoint
+
+    cfg = make_config(policy, "tiny", num_points=32)
+    weights = make_policy(cfg).state_dict()
+    torch.save({"format": 2, "policy_config": older_config(cfg), "model": weights, "ema": {"model": weights, "step": 3},
+                "dataset": {"config": {}}, "state": {"step": 3}}, tmp_path / "v2.pt")
+    migrated, ck = policy_from_checkpoint(tmp_path / "v2.pt")
+    assert ck["format"] == 3 and migrated.cfg == cfg  # teacher eval-ema (stamp, dp3) or online (flowpolicy); its condition
+    assert all(torch.equal(migrated.state_dict()[k], v) for k, v in weights.items())

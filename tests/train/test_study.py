@@ -50,7 +50,7 @@ def stage_processes(out: Path) -> list[int]:
     return pids
 
 
-@pytest.mark.parametrize("name", ["paper", "cpu", "cpu-smoke"])
+@pytest.mark.parametrize("name", ["paper", "cpu", "cpu-smoke", "stamp-diagnosis"])
 def test_shipped_studies_plan_with_the_programs_own_parsers(name):
     cfg = load_study(Path(REPO) / "studies" / f"{name}.toml")
     stages = plan_stages(cfg, "cpu")
@@ -60,6 +60,25 @@ def test_shipped_studies_plan_with_the_programs_own_parsers(name):
     assert len(ids) == len(stages) and all(set(s.needs) <= ids for s in stages)
     if name == "paper":  # the paper's protocol: 34 MetaWorld + 3 Adroit tasks, 3 policies, seeds 0-2
         assert [len(g.tasks) for g in cfg.groups] == [21, 4, 4, 5, 3] and cfg.num_runs == 333
+
+
+def test_variants_add_their_own_train_options_and_run_under_their_names(tmp_path):
+    """Issue #23: [variants.NAME] = a policy and options on top of [train] and [train.<policy>]; its runs, stage ids and
+    settings are its own; a variant without a known policy, or named like a policy, is refused."""
+    path = tmp_path / "v.toml"
+    path.write_text(SMOKE.read_text().replace('policies = ["stamp", "dp3"]', 'policies = ["stamp", "lean"]')
+                    + '\n[variants.lean]\npolicy = "stamp"\nno-pyramid = true\npolicy-set = ["num_points=64"]\n')
+    cfg = load_study(path)
+    assert cfg.arm("lean") == ("stamp", {"no-pyramid": True, "policy-set": ["num_points=64"]}) and cfg.arm("stamp") == ("stamp", {})
+    train = {s.id: s for s in plan_stages(cfg, "cpu") if s.kind == "train"}
+    lean = next(s for i, s in train.items() if "-lean-seed" in i)
+    plain = next(s for i, s in train.items() if "-stamp-seed" in i)
+    assert "runs/metaworld/button-press/lean/seed0" in lean.argv and lean.argv[lean.argv.index("--policy") + 1] == "stamp"
+    assert lean.settings["no_pyramid"] and lean.settings["policy_set"] == ["num_points=64"] and not plain.settings["no_pyramid"]
+    for extra, match in (('\n[variants.odd]\nno-pyramid = true\n', "needs policy"), ('\n[variants.dp3]\npolicy = "stamp"\n', "not a policy")):
+        path.write_text(SMOKE.read_text() + extra)
+        with pytest.raises(StampError, match=match):
+            load_study(path)
 
 
 def test_a_study_option_the_program_does_not_know_is_refused_before_anything_runs(tmp_path):
@@ -208,6 +227,27 @@ def test_report_names_a_missing_cell(finished_study, tmp_path):
     assert "drawer-close dp3 seed 0: missing: no final evaluation" in md
     r = study_cli("report", out)
     assert r.returncode == 0 and "missing: no final evaluation" in r.stdout
+
+
+@pytest.mark.slow
+def test_a_kept_study_continues_without_its_checkpoints(finished_study, tmp_path):
+    """Issue #23: `keep` copies each done stage's record and small outputs (no checkpoints, no logs); in a new folder
+    every one of those stages is done again, the report is the same, and the unfinished ones are still to run."""
+    study, done_out, _ = finished_study
+    r = study_cli("keep", done_out, "--to", tmp_path / "kept")
+    assert r.returncode == 0 and "kept 10 of 15 stages" in r.stdout, r.stdout + r.stderr
+    kept = tmp_path / "kept"
+    assert not list(kept.rglob("*.pt")) and not (kept / "logs").exists()
+    out = tmp_path / "again"
+    shutil.copytree(kept, out)
+    states = {s.id: state_on_disk(s, out)[0] for s in plan_stages(load_study(out / "study.toml"), "cpu")}
+    assert sum(v == "done" for v in states.values()) == 10 and states["collect-metaworld-no-such-task"] == "todo"
+    easy = lambda o: [line for line in (o / "report" / "table.md").read_text().splitlines() if line.startswith("| MetaWorld Easy |")]
+    write_report(out)
+    assert easy(out) == easy(done_out) and len(easy(out)) == 6  # 2 policies; 2 tasks x 2 policies
+    (out / "runs" / "metaworld" / "button-press" / "stamp" / "seed0" / "eval.json").unlink()  # its checkpoint is gone too
+    states = {s.id: state_on_disk(s, out)[0] for s in plan_stages(load_study(out / "study.toml"), "cpu")}
+    assert states["train-metaworld-button-press-stamp-seed0"] == "todo"  # retrained: its evaluation needs a checkpoint
 
 
 def test_a_stage_no_node_can_hold_is_refused_on_a_cluster_and_capped_on_a_local_ray():

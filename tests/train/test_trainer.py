@@ -103,7 +103,7 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
     # the checkpoint alone rebuilds the EMA policy, normalisers (the point cloud's too) and configs included
     policy, ck = policy_from_checkpoint(tmp_path / "full" / "latest.pt")
     assert ck["dataset"]["task"] == "reach-v3" and ck["train_config"]["steps"] == 12
-    assert torch.equal(policy.point_norm.high, full.policy.point_norm.high) and ck["format"] == 2
+    assert torch.equal(policy.point_norm.high, full.policy.point_norm.high) and ck["format"] == 3
     ds = WindowDataset(small_dataset, WindowConfig(8, 4, 4), split="valid")
     b = window_batch(ds, range(8))
     g = lambda: torch.Generator().manual_seed(3)
@@ -187,3 +187,45 @@ def test_held_out_error_compares_the_executed_actions(small_dataset):
             return batch["actions"][:, cfg.horizon_past:]
 
     assert held_out_action_error(Oracle(), str(small_dataset), cfg) == {"val_action_mse": 0.0}
+
+
+FLOWPOLICY_ON_STAMP = dict(obs_horizon=2, past_actions=0, horizon_past=1, num_points=512, fuse_frame=False, condition="concat",
+                           time_embedding=False, use_pyramid=False, use_gating=False, use_action_prior=False, inpaint_prob=0.0,
+                           teacher="online")
+
+
+def test_stamp_with_every_part_off_trains_flowpolicy_exactly(small_dataset, tmp_path):
+    """Issue #23, rung 0 of the diagnosis ladder: the network follows the config's switches, not the policy's name, so
+    FlowPolicy's preset written out on the stamp policy gives FlowPolicy's losses and weights, bit for bit."""
+    fp = trainer(small_dataset, tmp_path / "fp", policy="flowpolicy", steps=4, model={"cfm_delta_t": 0.1})
+    sp = trainer(small_dataset, tmp_path / "sp", policy="stamp", steps=4, model={**FLOWPOLICY_ON_STAMP, "cfm_delta_t": 0.1})
+    assert {**fp.pcfg.to_dict(), "policy": "stamp"} == sp.pcfg.to_dict()
+    for tr in (fp, sp):
+        tr.train(progress=False)
+    for (name, a), b in zip(fp.policy.state_dict().items(), sp.policy.state_dict().values()):
+        assert torch.equal(a, b), name
+    losses = lambda p: [json.loads(x)["train/loss"] for x in open(p / "metrics.jsonl") if "train/loss" in x]
+    assert losses(tmp_path / "fp") == losses(tmp_path / "sp")
+
+
+def test_the_teacher_ema_is_its_own_and_resumes_exactly(small_dataset, tmp_path):
+    """Teacher "ema": a constant-decay EMA beside the evaluation EMA, the teacher of the loss, in the checkpoint, resumed."""
+    model = {"teacher": "ema", "teacher_decay": 0.5, "cfm_delta_t": 0.1}
+    full = trainer(small_dataset, tmp_path / "full", steps=6, model=model)
+    before = {k: v.clone() for k, v in full.policy.state_dict().items()}
+    full.train(progress=False)
+    assert full.teacher_ema.decay() == 0.5 and full.ema.decay() != 0.5
+    # after one update from the same start, teacher = 0.5 * start + 0.5 * weights: it differs from both EMAs' schedules
+    differs = [k for k, v in full.teacher_ema.model.state_dict().items() if not torch.equal(v, full.ema.model.state_dict()[k])]
+    assert differs and any(not torch.equal(full.teacher_ema.model.state_dict()[k], before[k]) for k in differs)
+    assert "teacher_ema" in full.checkpoint() and "teacher_ema" not in trainer(small_dataset, tmp_path / "x", steps=1).checkpoint()
+    half = trainer(small_dataset, tmp_path / "half", steps=6, model=model)
+    half.train(progress=False, stop_at=3)
+    half.save("latest.pt")
+    resumed = trainer(small_dataset, tmp_path / "half", steps=6, model=model)
+    resumed.load(tmp_path / "half" / "latest.pt")
+    resumed.train(progress=False)
+    for (n, a), b in zip(full.teacher_ema.model.state_dict().items(), resumed.teacher_ema.model.state_dict().values()):
+        assert torch.equal(a, b), n
+    for (n, a), b in zip(full.policy.state_dict().items(), resumed.policy.state_dict().values()):
+        assert torch.equal(a, b), n

@@ -157,6 +157,30 @@ def test_flowpolicy_loss_is_flowpolicys_compute_loss():
         torch.testing.assert_close(ours[n], q.grad, rtol=1e-4, atol=1e-8, msg=n)
 
 
+def test_segment_weights_scale_each_samples_consistency_term_by_its_segment():
+    """Eq. 15's lambda^i: the weight of the segment that t lies in multiplies that sample's consistency term; uniform
+    weights are today's loss."""
+    from dataclasses import replace
+
+    from stamp_ms.models.consistency_fm import cfm_loss
+
+    torch.manual_seed(0)
+    cfg = tiny("stamp", inpaint_prob=0.0, teacher="stopgrad")
+    p = make_policy(cfg)
+    b = fake_window(cfg, B=4)
+    cond = p.condition(b)
+    a1 = p.action_norm.normalize(b["actions"])
+    noise = p.draw_noise(4, torch.Generator().manual_seed(0))
+    noise = FlowNoise(noise.a0, torch.tensor([0.1, 0.3, 0.6, 0.8]), noise.reveal)  # segments 1, 1, 2, 2
+    loss_of = lambda c, sl=slice(None): cfm_loss(c, a1[sl], noise.slice(sl), p.velocity(cond[sl]), p.velocity(cond[sl].detach()))[1]
+    uniform = loss_of(cfg)
+    assert loss_of(replace(cfg, cfm_segment_weights=(1.0, 1.0))) == uniform
+    weighted = loss_of(replace(cfg, cfm_segment_weights=(3.0, 0.0)))
+    first = loss_of(cfg, slice(0, 2))  # the first segment's two samples alone
+    assert weighted["loss_consistency"] == pytest.approx(3.0 * first["loss_consistency"] / 2, rel=1e-5)
+    assert weighted["loss_velocity"] == uniform["loss_velocity"]  # eq. 15 weights the consistency term only
+
+
 def test_window_relative_time_index_ignores_where_the_window_sits():
     torch.manual_seed(0)
     b = fake_window(tiny("stamp"))

@@ -1,0 +1,107 @@
+"""The diagnosis study's decision rule (docs/results/stamp-diagnosis.md) on synthetic runs: the shared-code check, the
+first rung that drops, the teacher and time winners with today's default kept inside the noise, and "pending"
+wherever a run the rule reads has not finished."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.conftest import REPO
+
+spec = importlib.util.spec_from_file_location("stamp_diagnosis", Path(REPO) / "scripts" / "stamp_diagnosis.py")
+diag = importlib.util.module_from_spec(spec)
+sys.modules["stamp_diagnosis"] = diag  # its dataclasses look their module up
+spec.loader.exec_module(diag)
+
+TASKS, SEEDS = ["a", "b", "c"], [0, 1]
+
+
+def variant(name: str, mse: float, successes: int, spread: float = 0.01) -> list:
+    """6 runs: MSE around `mse` (the same offsets per (task, seed) for every variant), `successes` of 20 each."""
+    runs = []
+    for i, (t, s) in enumerate((t, s) for t in TASKS for s in SEEDS):
+        r = diag.Run(name, t, s, curve=[(100, mse * 2), (290, mse + spread * (i - 2.5))], successes=successes, episodes=20)
+        runs.append(r)
+    return runs
+
+
+def ladder(**changes) -> dict:
+    runs = {v: variant(v, 0.2, 10) for v in diag.LADDER}
+    runs.update(changes)
+    return runs
+
+
+def test_the_shared_code_check_needs_identical_numbers():
+    runs = ladder()
+    assert diag.shared_code_check(runs) == "reproduced"
+    runs["r01-stamp-path"] = variant("r01-stamp-path", 0.2 + 1e-4, 10)
+    assert diag.shared_code_check(runs).startswith("DIFFERS")
+    runs["r01-stamp-path"][0].successes = None
+    assert diag.shared_code_check(runs) == "pending"
+
+
+def test_the_first_rung_that_drops_is_named_and_noise_is_not_a_drop():
+    runs = ladder(**{"r05-history": variant("r05-history", 0.205, 9),  # within noise on both
+                     "r07-time": variant("r07-time", 0.30, 10),  # MSE up 50 % on every pair
+                     "r08-pyramid": variant("r08-pyramid", 0.30, 10),
+                     "r09-gates": variant("r09-gates", 0.30, 2)})  # success 10/20 -> 2/20
+    verdicts = dict(diag.ladder_verdicts(runs))
+    assert verdicts["r05-history"] == "same" and verdicts["r06-points"] == "same"
+    assert verdicts["r07-time"] == "drops (held-out MSE)" and verdicts["r08-pyramid"] == "same"
+    assert verdicts["r09-gates"] == "drops (success)"
+    assert "**First rung that drops:** r07-time" in diag.tables(runs, _cfg(), "abc")
+    runs["r03-condition"][2].successes = None
+    assert dict(diag.ladder_verdicts(runs))["r03-condition"] == "pending"
+    assert "**First rung that drops:** r07-time so far: a rung before it is pending" in diag.tables(runs, _cfg(), "abc")
+
+
+def test_a_small_mse_rise_under_ten_percent_is_not_a_drop():
+    runs = ladder(**{"r04-horizon": variant("r04-horizon", 0.21, 10)})  # +5 %, on every pair (far beyond 2 se)
+    assert dict(diag.ladder_verdicts(runs))["r04-horizon"] == "same"
+
+
+def test_the_teacher_winner_and_todays_default_inside_the_noise():
+    runs = {v: variant(v, 0.3, 4) for v in diag.TEACHERS}
+    runs["t-online-dt0.1"] = variant("t-online-dt0.1", 0.15, 12)
+    runs["t-stopgrad-dt0.1"] = variant("t-stopgrad-dt0.1", 0.10, 11)  # ties on success, lower MSE: the winner
+    choice, why = diag.winner(runs, list(diag.TEACHERS), diag.TODAY_TEACHER)
+    assert choice == "t-stopgrad-dt0.1" and "t-online-dt0.1" in why
+    runs[diag.TODAY_TEACHER] = variant(diag.TODAY_TEACHER, 0.1001, 11, spread=0.02)  # ties, and within noise: it stays
+    assert diag.winner(runs, list(diag.TEACHERS), diag.TODAY_TEACHER)[0] == diag.TODAY_TEACHER
+    runs["t-ema-dt0.01"] = variant("t-ema-dt0.01", 0.1, 11)[:5] + [diag.Run("t-ema-dt0.01", "c", 1)]
+    assert diag.winner(runs, list(diag.TEACHERS), diag.TODAY_TEACHER)[0] == "pending"
+
+
+def _cfg():
+    from train.study_plan import load_study
+
+    return load_study(Path(REPO) / "studies" / "stamp-diagnosis.toml")
+
+
+def test_the_script_reads_a_study_folder_and_writes_between_the_markers(tmp_path):
+    cfg = _cfg()
+    (tmp_path / "study.toml").write_text(cfg.source)
+    for task in ("plate-slide", "button-press"):
+        for v in ("r00-flowpolicy", "r01-stamp-path"):
+            for seed in cfg.seeds:
+                run = tmp_path / "runs" / "metaworld" / task / v / f"seed{seed}"
+                run.mkdir(parents=True)
+                (run / "results.json").write_text(json.dumps({"held_out": [{"step": 58, "epoch": 2, "val_action_mse": 0.5},
+                                                                            {"step": 290, "epoch": 10, "val_action_mse": 0.14}]}))
+                (run / "eval.json").write_text(json.dumps({"complete": True, "successes": 7, "episodes": 20}))
+    doc = tmp_path / "doc.md"
+    doc.write_text(f"head\n{diag.START}\nold\n{diag.END}\ntail\n")
+    r = subprocess.run([sys.executable, "scripts/stamp_diagnosis.py", str(tmp_path), "--markdown", str(doc),
+                        "--figures", str(tmp_path / "fig")], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    text = doc.read_text()
+    assert text.startswith("head\n") and text.endswith("tail\n") and "old" not in text
+    assert "**Shared code (r01 = r00):** pending" in text  # drawer-close has not run
+    assert "| r00-flowpolicy | 0.1400 ± 0.0000 | 28/80 (35 %) | 14/40 · 14/40 · – | 4 of 6 |" in text
+    assert "**Rule's choice:** pending" in text
+    assert (tmp_path / "fig" / "ladder.png").stat().st_size > 1000
+    r = subprocess.run([sys.executable, "scripts/stamp_diagnosis.py", str(tmp_path / "nowhere")], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "holds no study.toml" in r.stderr
