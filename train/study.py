@@ -164,14 +164,19 @@ def keep_study_file(out: Path, cfg: StudyConfig) -> None:
     write_text_atomic(path, cfg.source)
 
 
+# Which ready stage goes first when CPUs free up: a run's evaluation before the next training, so that a study
+# stopped midway holds whole runs (train and eval) rather than many trainings waiting for their evaluations.
+KIND_ORDER = {"eval": 0, "collect": 1, "train": 2}
+
+
 def drive(stages: list[Stage], cfg: StudyConfig, out: Path, nodes: list[dict[str, float]]) -> dict[str, dict[str, Any]]:
-    """Submit every stage that is not done (after the stages it needs), report each as it finishes."""
+    """Run every stage that is not done, each once the stages it needs have finished, evaluations first, with no more
+    stages in flight than the cluster has CPUs for; report each as it finishes."""
     import ray
 
     remote = ray.remote(max_retries=2)(execute)  # Ray's retries: a lost worker or node; execute retries a failing program
     results: dict[str, dict[str, Any]] = {}
-    refs: dict[Any, Stage] = {}
-    by_id: dict[str, Any] = {}
+    waiting: list[Stage] = []
     for s in stages:
         state, why = state_on_disk(s, out)
         if state == "done":
@@ -181,22 +186,32 @@ def drive(stages: list[Stage], cfg: StudyConfig, out: Path, nodes: list[dict[str
                              "reason": f"{why}; its outputs are kept: use another --out for these settings, or delete the outputs "
                                        f"of this stage and of the stages after it, with their done/ and started/ records"}
         else:
-            upstream = [by_id.get(d, results.get(d)) for d in s.needs]
-            ref = remote.options(name=s.id, num_cpus=s.num_cpus, num_gpus=s.num_gpus).remote(s, str(out), cfg.retries + 1, *upstream)
-            refs[ref] = s
-            by_id[s.id] = ref
+            waiting.append(s)
+    cpus = sum(n.get("CPU", 0) for n in nodes)
     skipped = sum(r.get("skipped", False) for r in results.values())
-    print(f"study {cfg.name}: {len(stages)} stages ({cfg.num_runs} runs), {skipped} already done, {len(refs)} to run; "
-          f"Ray: {len(nodes)} node(s), {sum(n.get('CPU', 0) for n in nodes):g} CPUs, {sum(n.get('GPU', 0) for n in nodes):g} GPUs; "
-          f"logs in {out / 'logs'}")
+    print(f"study {cfg.name}: {len(stages)} stages ({cfg.num_runs} runs), {skipped} already done, {len(waiting)} to run; "
+          f"Ray: {len(nodes)} node(s), {cpus:g} CPUs, {sum(n.get('GPU', 0) for n in nodes):g} GPUs; logs in {out / 'logs'}")
     status_file = out / "study_status.json"
+    order = {s.id: i for i, s in enumerate(stages)}
+    refs: dict[Any, Stage] = {}
     with tqdm(total=len(stages), initial=len(results), desc="stages", unit="stage", dynamic_ncols=True) as bar:
-        pending = list(refs)
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            s = refs[ready[0]]
+        while waiting or refs:
+            ready = sorted((s for s in waiting if all(d in results for d in s.needs)), key=lambda s: (KIND_ORDER[s.kind], order[s.id]))
+            busy = sum(refs[r].num_cpus for r in refs)
+            for s in ready:
+                if refs and busy + s.num_cpus > cpus:
+                    break
+                ref = remote.options(name=s.id, num_cpus=s.num_cpus, num_gpus=s.num_gpus).remote(
+                    s, str(out), cfg.retries + 1, *(results[d] for d in s.needs))
+                refs[ref] = s
+                busy += s.num_cpus
+                waiting.remove(s)
+            if not refs:  # cannot happen for a planned study: every stage's needs are stages of the same plan
+                raise RuntimeError(f"stages wait on stages outside the study: {[s.id for s in waiting]}")
+            done, _ = ray.wait(list(refs), num_returns=1)
+            s = refs.pop(done[0])
             try:
-                r = ray.get(ready[0])
+                r = ray.get(done[0])
             except ray.exceptions.RayTaskError as e:  # a bug or an environment problem in execute itself (not the program)
                 r = {"id": s.id, "label": s.label, "status": "failed", "reason": f"{type(e.cause).__name__}: {e.cause}"}
             except ray.exceptions.RayError as e:  # the worker or node was lost more often than Ray retries
