@@ -34,6 +34,7 @@ import numpy as np
 from datagen.collection import CollectConfig, collect, run_expert_episode
 from envs import make_env, suite_class
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.pointcloud import depth_to_world_points, farthest_point_sample
 
 
@@ -88,15 +89,19 @@ def measure_worker(cfg: CollectConfig, episodes: int) -> float:
     return steps / dt
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--suite", default="metaworld")
     p.add_argument("--task", default="reach")
-    p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--max-steps", type=int, default=None, help="default: the suite's (metaworld 200, maniskill 400, adroit 300 / relocate 200)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
+    p.add_argument("--episodes", type=positive_int, default=4)
+    p.add_argument("--max-steps", type=positive_int, default=None, help="default: the suite's (metaworld 200, maniskill 400, adroit 300 / relocate 200)")
+    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1)
+    p.add_argument("--json", type=output_file)
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
     cls = suite_class(args.suite)
     task = cls.canonical_task(args.task)
     cfg = CollectConfig(args.suite, task, cls.default_obs_config(task), max_steps=args.max_steps or cls.default_max_steps(task),
@@ -136,4 +141,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

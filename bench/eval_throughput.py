@@ -28,23 +28,28 @@ from pathlib import Path
 from datagen.collection import CollectConfig, collect
 from envs import suite_class
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.data import read_info
 from stamp_ms.models import POLICIES, make_config
 from train.evaluation import RolloutEvaluator, rollout_spec
 from train.trainer import TrainConfig, Trainer, checkpoint_dataset
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--suite", default="metaworld")
     p.add_argument("--task", default="button-press")
-    p.add_argument("--workers", type=int, default=2, help="collection processes and evaluation environments")
-    p.add_argument("--episodes", type=int, default=4, help="episodes collected, and evaluated per policy")
+    p.add_argument("--workers", type=positive_int, default=2, help="collection processes and evaluation environments")
+    p.add_argument("--episodes", type=positive_int, default=4, help="episodes collected, and evaluated per policy")
     p.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"])
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
+    p.add_argument("--json", type=output_file)
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
     cls = suite_class(args.suite)
     task = cls.canonical_task(args.task)
     cfg = CollectConfig(args.suite, task, cls.default_obs_config(task), max_steps=cls.default_max_steps(task),
@@ -90,4 +95,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

@@ -11,26 +11,29 @@ the first cloud. A benchmark, not a test.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.pointcloud import CropBox, make_cloud
 from stamp_ms.pointcloud.batched_sampling import batched_farthest_point_sample, coverage
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cpu")
-    p.add_argument("--batch", type=int, nargs="+", default=[1, 16])
-    p.add_argument("--points", type=int, default=16384)
-    p.add_argument("--num-points", type=int, default=1024)
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
+    p.add_argument("--batch", type=positive_int, nargs="+", default=[1, 16])
+    p.add_argument("--points", type=positive_int, default=16384)
+    p.add_argument("--num-points", type=positive_int, default=1024)
+    p.add_argument("--json", type=output_file)
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
     dev = torch.device(args.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     box = CropBox((-9.0,) * 3, (9.0,) * 3)
@@ -65,4 +68,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

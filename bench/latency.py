@@ -27,13 +27,13 @@ import argparse
 import itertools
 import sys
 import time
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.cli import non_negative_int, output_file, positive_int, run_main
 from stamp_ms.models import make_config, make_policy
 from stamp_ms.models.streaming import StreamingPolicy
 from stamp_ms.rollout.agent import PolicyAgent
@@ -102,18 +102,22 @@ def time_rounds(calls: dict[str, Callable[[], object]], per_round: int, rounds: 
     return out
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--device", default="cpu")
     p.add_argument("--preset", nargs="+", default=["paper"], choices=["paper", "small", "tiny", "all"])
-    p.add_argument("--batch", nargs="+", type=int, default=[1], help="environments per call")
-    p.add_argument("--calls", type=int, default=100, help="timed calls (and chunks of env steps) per variant")
-    p.add_argument("--warmup", type=int, default=10)
-    p.add_argument("--num-points", type=int, default=1024)
+    p.add_argument("--batch", nargs="+", type=positive_int, default=[1], help="environments per call")
+    p.add_argument("--calls", type=positive_int, default=100, help="timed calls (and chunks of env steps) per variant")
+    p.add_argument("--warmup", type=non_negative_int, default=10)
+    p.add_argument("--num-points", type=positive_int, default=1024)
     p.add_argument("--no-env-step", action="store_true", help="per-chunk figures only")
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
+    p.add_argument("--json", type=output_file)
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
     presets = ["tiny", "small", "paper"] if "all" in args.preset else args.preset
     dev = torch.device(args.device)
     dev_name = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else f"cpu ({torch.get_num_threads()} threads)"
@@ -165,4 +169,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

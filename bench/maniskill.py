@@ -18,7 +18,6 @@ import argparse
 import importlib
 import sys
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -29,6 +28,7 @@ from envs.batched import BatchedEnv, EpisodeStart, WorkerPoolEnv
 from envs.registry import suite_class
 from envs.vector_env import RolloutSpec
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.models import make_config, make_policy
 from stamp_ms.rollout import PolicyAgent
 
@@ -94,15 +94,19 @@ def batched_rates(env: BatchedEnv, steps: int, device: str) -> tuple[float, floa
     return rates[0], rates[1]
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="PickCube-v1")
-    p.add_argument("--envs", type=int, nargs="+", default=[1, 2], help="worker counts to measure")
-    p.add_argument("--steps", type=int, default=60, help="steps per measurement (per env)")
+    p.add_argument("--envs", type=positive_int, nargs="+", default=[1, 2], help="worker counts to measure")
+    p.add_argument("--steps", type=positive_int, default=60, help="steps per measurement (per env)")
     p.add_argument("--device", default="cpu", help="cuda adds the GPU-simulation rows")
-    p.add_argument("--gpu-envs", type=int, default=256)
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
+    p.add_argument("--gpu-envs", type=positive_int, default=256)
+    p.add_argument("--json", type=output_file)
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
     obs_cfg = suite_class("maniskill").default_obs_config(args.task)
     spec = RolloutSpec("maniskill", args.task, obs_cfg, max_steps=10 * args.steps)
     rows = []
@@ -136,4 +140,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import resource
-import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -25,6 +24,7 @@ import numpy as np
 import torch
 
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.models import make_config
 from train.trainer import TrainConfig, Trainer
@@ -66,16 +66,20 @@ def measure(policy: str, args: argparse.Namespace, data: Path, out: Path) -> dic
             "params": sum(p.numel() for p in tr.policy.parameters()), "frames_per_window": pcfg.obs_horizon}
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="small")
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--stretch", type=int, default=16)
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--num-points", type=int, default=1024)
+    p.add_argument("--batch-size", type=positive_int, default=128)
+    p.add_argument("--stretch", type=positive_int, default=16)
+    p.add_argument("--steps", type=positive_int, default=10)
+    p.add_argument("--num-points", type=positive_int, default=1024)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
+    p.add_argument("--json", type=output_file)
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "synthetic.h5"
         synthetic_dataset(data, episodes=2, steps=200, num_points=args.num_points)
@@ -98,4 +102,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

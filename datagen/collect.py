@@ -25,10 +25,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from stamp_ms.cli import fraction, positive_int, run_main
+from stamp_ms.cli import fraction, non_negative_float, output_file, positive_int, run_main, seed
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from datagen.collection import CollectConfig, PartsDir, collect
 from envs import SUITES, suite_class
+from stamp_ms.data.hdf5_format import demo_keys, open_dataset, split_masks
 from stamp_ms.errors import StampError
 
 
@@ -44,12 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", choices=SUITES, default="metaworld", help="simulator suite")
     p.add_argument("--task", help="task name, e.g. assembly or assembly-v3 (see --list-tasks)")
     p.add_argument("--episodes", type=positive_int, help="successful episodes to keep")
-    p.add_argument("--out", type=Path, help="output .h5 file (parent folders are created)")
+    p.add_argument("--out", type=output_file, help="output .h5 file (parent folders are created)")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel simulator processes")
     p.add_argument("--max-steps", type=positive_int, default=None,
                    help="steps per episode (metaworld: 200, adroit: 300, relocate 200, DP3's conventions); "
                    "for maniskill the longest plan kept (400)")
-    p.add_argument("--seed", type=int, default=0, help="base seed; episode j uses a variation derived from (seed, j)")
+    p.add_argument("--seed", type=seed, default=0, help="base seed; episode j uses a variation derived from (seed, j)")
     p.add_argument("--max-attempts", type=positive_int, default=None, help="give up after this many attempts (default 3*episodes+10)")
     p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
     add_observation_arguments(p.add_argument_group("observation (defaults depend on the suite)"))
@@ -62,10 +63,23 @@ def build_parser() -> argparse.ArgumentParser:
     a = p.add_argument_group("adroit")
     a.add_argument("--expert-weights", help="the DAPG expert's .npz file, or the folder of <task>-v0_dapg_policy.npz files "
                    "(default: $STAMP_ADROIT_EXPERTS, else ../shared/experts/adroit_dapg/ beside the project; docs/adroit.md)")
-    a.add_argument("--expert-noise", type=float, metavar="SCALE",
+    a.add_argument("--expert-noise", type=non_negative_float, metavar="SCALE",
                    help="sample the expert's Gaussian with its std scaled by SCALE, for more diverse demos (default 0: the mean action)")
     p.add_argument("--list-tasks", action="store_true", help="print the suite's task names and exit")
     return p
+
+
+def check_split(out: Path, valid_fraction: float, split_seed: int) -> None:
+    """A complete file is not rewritten; say so when --valid-fraction asks for another split than the one it holds."""
+    with open_dataset(out) as f:
+        names = demo_keys(f)
+        stored = [n.decode() for n in f["mask/valid"][()]]
+    wanted = split_masks(names, valid_fraction, split_seed)[1]
+    if stored != wanted:
+        raise StampError(f"{out} already holds these episodes, with {len(stored)} of {len(names)} demos in mask/valid; "
+                         f"--valid-fraction {valid_fraction:g} would list {len(wanted)}. Nothing was changed: the split is made "
+                         f"when a file is written. Leave --valid-fraction at the file's value, or collect into another --out "
+                         f"for another split.")
 
 
 def check_output_path(out: Path) -> None:
@@ -129,6 +143,7 @@ def main() -> int:
         for bar in bars:
             bar.close()
     if s.new_attempts == 0 and not s.assembled:
+        check_split(args.out, args.valid_fraction, cfg.seed)
         print(f"{s.out} already holds {s.kept} episodes (>= {args.episodes} requested) with these settings; nothing to do.")
         return 0
     if s.new_attempts == 0:

@@ -35,7 +35,7 @@ from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, write_dataset, write_episode
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.output_lock import exclusive_output
-from stamp_ms.worker_lifetime import die_with_parent
+from stamp_ms.worker_lifetime import children_ignore_interrupts, die_with_parent, stop_worker_processes
 
 PACKAGES = ("stamp-ms", "numpy", "torch", "open3d", "h5py", "gymnasium", "mujoco", "metaworld", "gymnasium-robotics", "mani-skill", "sapien")
 
@@ -363,9 +363,10 @@ def _collect(cfg: CollectConfig, out: Path, episodes: int, *, workers: int, max_
                     _raise_too_many_failures(done, episodes, max_attempts, cfg)
                 results = [_run_attempt(next_attempt())]
             else:
-                while len(pending) < workers and should_submit():
-                    j = next_attempt()
-                    pending[pool.submit(_run_attempt, j)] = j
+                with children_ignore_interrupts():  # a submit may start a worker
+                    while len(pending) < workers and should_submit():
+                        j = next_attempt()
+                        pending[pool.submit(_run_attempt, j)] = j
                 if not pending:
                     _raise_too_many_failures(done, episodes, max_attempts, cfg)
                 finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
@@ -379,6 +380,10 @@ def _collect(cfg: CollectConfig, out: Path, episodes: int, *, workers: int, max_
                 steps += r.steps
                 padded += r.padded_frames
             report()
+    except KeyboardInterrupt:
+        if pool is not None:  # the finished episodes are saved parts; the ones in progress are dropped
+            stop_worker_processes()
+        raise
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)

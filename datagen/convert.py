@@ -43,7 +43,7 @@ import numpy as np
 
 from datagen.collection import provenance
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
-from stamp_ms.cli import fraction, positive_int, run_main
+from stamp_ms.cli import fraction, input_path, output_path, positive_int, run_main
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.errors import DatasetError, StampError
 
@@ -110,11 +110,11 @@ def dp3_episodes(arrays: dict[str, np.ndarray], ends: np.ndarray, source: str) -
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen/convert.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("input", type=Path, help="input store or file")
+    p.add_argument("input", type=input_path, help="input store or file")
     way = p.add_mutually_exclusive_group(required=True)
     way.add_argument("--from", dest="fmt", choices=["dp3-zarr", "maniskill"], help="import from this format")
     way.add_argument("--to", choices=["maniskill", "lerobot"], help="export one of our datasets to this format")
-    p.add_argument("--out", type=Path, required=True,
+    p.add_argument("--out", type=output_path, required=True,
                    help="output .h5 (must not exist); --to maniskill: OUT.h5 and OUT.json are written (neither may exist); "
                         "--to lerobot: the dataset folder (must not exist)")
     p.add_argument("--suite", default="metaworld", help="dp3-zarr: suite the demos come from (for evaluation)")

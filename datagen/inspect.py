@@ -19,18 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
-from stamp_ms.cli import run_main
+from stamp_ms.cli import input_file, non_negative_int, output_file, positive_int, run_main
 from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset, read_array
 from stamp_ms.errors import DatasetError
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen/inspect.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("file", type=Path, help="a stamp-ms .h5 dataset")
-    p.add_argument("--render", type=Path, metavar="OUT.png", help="draw point-cloud frames of --demo into a PNG")
-    p.add_argument("--demo", type=int, default=0, help="demo index for --render")
-    p.add_argument("--frames", type=int, default=4, help="frames to draw with --render (evenly spaced)")
-    p.add_argument("--replay", type=int, metavar="K", help="replay demo K in the simulator and report success and state drift")
+    p.add_argument("file", type=input_file, help="a stamp-ms .h5 dataset")
+    p.add_argument("--render", type=output_file, metavar="OUT.png", help="draw point-cloud frames of --demo into a PNG")
+    p.add_argument("--demo", type=non_negative_int, default=0, help="demo index for --render")
+    p.add_argument("--frames", type=positive_int, default=4, help="frames to draw with --render (evenly spaced)")
+    p.add_argument("--replay", type=non_negative_int, metavar="K", help="replay demo K in the simulator and report success and state drift")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
 

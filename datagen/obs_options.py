@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from envs import ObsConfig, suite_class
-from stamp_ms.cli import positive_int
+from stamp_ms.cli import finite_float, positive_int
 from stamp_ms.errors import StampError
 
 
@@ -19,8 +19,8 @@ def add_observation_arguments(g: argparse._ActionsContainer) -> None:
     g.add_argument("--width", type=positive_int, help="depth image width (default 256 metaworld, 128 others)")
     g.add_argument("--height", type=positive_int, help="depth image height (default 256 metaworld, 128 others)")
     g.add_argument("--num-points", type=positive_int, help="points per cloud after farthest-point sampling (default 1024)")
-    g.add_argument("--crop-low", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box low corner, world frame (m)")
-    g.add_argument("--crop-high", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box high corner, world frame (m)")
+    g.add_argument("--crop-low", type=finite_float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box low corner, world frame (m)")
+    g.add_argument("--crop-high", type=finite_float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box high corner, world frame (m)")
     g.add_argument("--rgb", action="store_true", help="also store point colours (obs/point_rgb)")
     g.add_argument("--remove-outliers", action="store_true",
                    help="drop stray points with Open3D's statistical outlier removal (20 neighbours, 2 std) before sampling")

@@ -140,12 +140,23 @@ class WorkerPoolEnv(BatchedEnv):
     def render_rgb(self, env_ids: Sequence[int]) -> list[np.ndarray]:
         return [self._rgb[e] for e in env_ids]
 
+    def _discard(self) -> None:
+        """Stop every worker of a pool that lost one, asking them nothing: gymnasium's close first waits for the pending
+        step (EOFError from the dead worker, again at garbage collection), and a live worker whose pipe closes before
+        it is stopped prints its own traceback. Terminate, then close the pipes, then mark the pool closed."""
+        for proc in self._vec.processes:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in self._vec.processes:
+            proc.join(timeout=30)
+        for pipe in self._vec.parent_pipes:
+            if pipe is not None:
+                pipe.close()
+        self._vec.closed = True
+
     def restart(self) -> None:
         """Terminate every worker (the pipes of a pool with a dead member are not reusable) and start afresh."""
-        try:
-            self._vec.close(terminate=True)
-        except Exception:  # a pool with a dead worker can fail to close in assorted ways; it is discarded
-            pass
+        self._discard()
         self.restarts += 1
         self._vec = self._start()
         self._rgb = [None] * self.num_envs
@@ -154,11 +165,13 @@ class WorkerPoolEnv(BatchedEnv):
         return [p.pid for p in self._vec.processes]
 
     def close(self) -> None:
-        lost = any(not p.is_alive() for p in self._vec.processes)
+        if any(not p.is_alive() for p in self._vec.processes):  # a pool with a dead worker cannot close politely
+            self._discard()
+            return
         try:
-            self._vec.close(terminate=lost)  # a pool with a dead worker cannot close politely
+            self._vec.close()
         except _LOST:
-            pass
+            self._discard()
 
 
 def make_batched_env(spec: RolloutSpec, num_envs: int, sim: str = "auto", device: str | torch.device = "cpu") -> BatchedEnv:

@@ -23,6 +23,7 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 from envs.base import ObsConfig
 from envs.registry import make_env, suite_class
 from stamp_ms.errors import StampError
+from stamp_ms.worker_lifetime import children_ignore_interrupts
 
 
 @dataclass(frozen=True)
@@ -142,10 +143,33 @@ def single_threaded_children() -> Iterator[None]:
                 os.environ[k] = v
 
 
+class QuietWorkersVectorEnv(AsyncVectorEnv):
+    """gymnasium's AsyncVectorEnv whose workers never see Ctrl-C (`children_ignore_interrupts`): the evaluation
+    reports it once and closes them, instead of each worker printing a traceback. The parent hears Ctrl-C again as
+    soon as the workers are started, before it waits for them to be ready."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self._held = children_ignore_interrupts()
+        self._held.__enter__()
+        try:
+            super().__init__(*args, **kwargs)
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        if self._held is not None:
+            self._held.__exit__(None, None, None)
+            self._held = None
+
+    def _check_spaces(self) -> None:  # AsyncVectorEnv.__init__ calls this once every worker has started
+        self._release()
+        super()._check_spaces()
+
+
 def make_vector_env(spec: RolloutSpec, num_envs: int) -> AsyncVectorEnv:
     """`num_envs` spawned workers, each with its own simulator and renderer, single-threaded; autoreset disabled."""
     if num_envs < 1:
         raise StampError(f"--num-envs must be >= 1, got {num_envs}")
     fns = [functools.partial(PointCloudGymEnv, spec) for _ in range(num_envs)]
     with single_threaded_children():
-        return AsyncVectorEnv(fns, shared_memory=True, context="spawn", autoreset_mode=AutoresetMode.DISABLED)
+        return QuietWorkersVectorEnv(fns, shared_memory=True, context="spawn", autoreset_mode=AutoresetMode.DISABLED)

@@ -1,39 +1,179 @@
-"""Command-line plumbing shared by every entry point: argument types, and clear errors instead of tracebacks."""
+"""Command-line plumbing shared by every entry point: option types that refuse a bad value while parsing (exit 2, the
+option named, nothing written yet), and clear errors instead of tracebacks.
+
+Every numeric or path option of every command uses one of the types below (tests/stamp_ms/test_cli.py reads each
+parser and fails on a bare `int`, `float` or `Path`); each type also lists values it must refuse, which that test
+feeds to every option that uses it.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
-from typing import Callable
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator
 
 from stamp_ms.errors import StampError
 
+INT_MAX = 2**31 - 1  # counts, sizes and steps above this are typing mistakes (and overflow int32 tensors)
+SEED_MAX = 2**32 - 1  # numpy's seed range
 
-def positive_int(text: str) -> int:
+
+class Integer:
+    """A whole number in [low, high]."""
+
+    def __init__(self, low: int, high: int = INT_MAX) -> None:
+        self.low, self.high = low, high
+        self.__name__ = f"integer >= {low}"  # argparse names the type in its messages
+
+    def __call__(self, text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if v < self.low:
+            raise argparse.ArgumentTypeError(f"must be at least {self.low}, got {v}")
+        if v > self.high:
+            raise argparse.ArgumentTypeError(f"must be at most {self.high}, got {v}")
+        return v
+
+    def bad_values(self, tmp: Path) -> list[str]:
+        return [str(self.low - 1), str(self.high + 1), "1.5", "nan", "inf", "ten", ""]
+
+
+class Real:
+    """A finite number in the interval from low to high, each end open or closed."""
+
+    def __init__(self, low: float = -math.inf, high: float = math.inf, *, low_open: bool = False, high_open: bool = False) -> None:
+        self.low, self.high, self.low_open, self.high_open = low, high, low_open, high_open
+        self.interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        self.__name__ = f"number in {self.interval}"
+
+    def __call__(self, text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        below = v < self.low or (self.low_open and v == self.low)
+        above = v > self.high or (self.high_open and v == self.high)
+        if below or above:
+            raise argparse.ArgumentTypeError(f"must be in {self.interval}, got {v:g}")
+        return v
+
+    def bad_values(self, tmp: Path) -> list[str]:
+        out = ["nan", "inf", "-inf", "1e999", "ten", ""]
+        if math.isfinite(self.low):
+            out += [repr(self.low - 1.0)] + ([repr(self.low)] if self.low_open else [])
+        if math.isfinite(self.high):
+            out += [repr(self.high + 1.0)] + ([repr(self.high)] if self.high_open else [])
+        return out
+
+
+KINDS = ("file", "folder", "path")  # what a path option names; "path": either
+_paths_checked = True  # off inside paths_unchecked()
+
+
+@contextmanager
+def paths_unchecked() -> Iterator[None]:
+    """Parse command lines whose paths do not exist yet: a study plans its stages before their inputs are made, and
+    from another folder than the stages run in. Path options are read as paths; every other check stays."""
+    global _paths_checked
+    before, _paths_checked = _paths_checked, False
     try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}")
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
+        yield
+    finally:
+        _paths_checked = before
 
 
-def fraction(text: str) -> float:
-    v = float(text)
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {v}")
-    return v
+class ExistingPath:
+    """A file or folder (kind) that exists and can be read."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self.__name__ = f"existing {kind}"
+
+    def __call__(self, text: str) -> Path:
+        p = Path(text)
+        if not text:
+            raise argparse.ArgumentTypeError("expected a path, got an empty string")
+        if not _paths_checked:
+            return p
+        if not p.exists():
+            raise argparse.ArgumentTypeError(f"{text} does not exist")
+        if self.kind == "file" and p.is_dir():
+            raise argparse.ArgumentTypeError(f"{text} is a folder; a file is expected")
+        if self.kind == "folder" and not p.is_dir():
+            raise argparse.ArgumentTypeError(f"{text} is a file; a folder is expected")
+        if not os.access(p, os.R_OK):
+            raise argparse.ArgumentTypeError(f"{text} cannot be read (permissions)")
+        return p
+
+    def bad_values(self, tmp: Path) -> list[str]:
+        wrong_kind = {"file": [str(sample_folder(tmp))], "folder": [str(sample_file(tmp))], "path": []}[self.kind]
+        return ["", str(tmp / "no such file.h5")] + wrong_kind
 
 
-def probability(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
-    return v
+class OutputPath:
+    """A file or folder (kind) to create or add to: not a folder where a file is wanted nor the other way round, under a
+    folder that exists or can be created."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self.__name__ = f"output {kind}"
+
+    def __call__(self, text: str) -> Path:
+        p = Path(text)
+        if not text:
+            raise argparse.ArgumentTypeError("expected a path, got an empty string")
+        if not _paths_checked:
+            return p
+        if self.kind == "folder" and p.exists() and not p.is_dir():
+            raise argparse.ArgumentTypeError(f"{text} is a file; a folder is expected (choose another path)")
+        if self.kind == "file" and p.is_dir():
+            raise argparse.ArgumentTypeError(f"{text} is a folder; a file path is expected, e.g. {p / 'out'}")
+        for parent in p.absolute().parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise argparse.ArgumentTypeError(f"{parent} is a file, so {text} cannot be created under it")
+                if not os.access(parent, os.W_OK | os.X_OK):
+                    raise argparse.ArgumentTypeError(f"{parent} is not writable, so {text} cannot be created")
+                break
+        return p
+
+    def bad_values(self, tmp: Path) -> list[str]:
+        f = sample_file(tmp)
+        wrong_kind = {"file": [str(sample_folder(tmp))], "folder": [str(f)], "path": []}[self.kind]
+        return ["", str(f / "below-a-file")] + wrong_kind
+
+
+def sample_file(tmp: Path) -> Path:
+    """A file in `tmp` for bad_values (a file where a folder is expected)."""
+    f = tmp / "a file"
+    f.write_text("not a folder")
+    return f
+
+
+def sample_folder(tmp: Path) -> Path:
+    d = tmp / "a folder"
+    d.mkdir(exist_ok=True)
+    return d
+
+
+positive_int = Integer(1)
+non_negative_int = Integer(0)
+seed = Integer(0, SEED_MAX)
+positive_float = Real(0.0, low_open=True)
+non_negative_float = Real(0.0)
+finite_float = Real()
+fraction = Real(0.0, 1.0, high_open=True)
+probability = Real(0.0, 1.0)
+input_file, input_dir, input_path = (ExistingPath(k) for k in KINDS)
+output_file, output_dir, output_path = (OutputPath(k) for k in KINDS)
 
 
 def require_device(device: str) -> None:
@@ -46,12 +186,19 @@ def require_device(device: str) -> None:
 
 
 def run_main(main: Callable[[], int]) -> None:
-    """Run a CLI main: StampError -> message and exit 2; Ctrl-C -> exit 130."""
+    """Run a CLI main: StampError -> message and exit 2; Ctrl-C -> exit 130; a closed stdout (`| head`) -> quiet exit."""
     try:
-        sys.exit(main())
+        code = main()
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler, rather than at interpreter exit
+        sys.exit(code)
     except StampError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)
         sys.exit(130)
+    except BrokenPipeError:
+        # The reader went away (`inspect.py FILE | head`): what it wanted was written. Point stdout at /dev/null so
+        # that the flush at exit does not raise again (Python's documented recipe); 141 is the shell's SIGPIPE code.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(141)

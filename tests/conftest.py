@@ -58,6 +58,38 @@ def kill_collection(args: list, out, parts_done: int, timeout: float, poll: floa
     return parts.done()
 
 
+def ctrl_c(args: list, when, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run `python ARGS` from the repo root and press Ctrl-C once `when(pid)` holds: SIGINT to its whole process group,
+    as a terminal sends it, workers included. Returns the finished process (returncode, stdout, stderr)."""
+    def as_a_shell_starts_it() -> None:  # pytest's process may ignore or block SIGINT; a shell's child does neither
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+    proc = subprocess.Popen([sys.executable, *map(str, args)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=as_a_shell_starts_it)
+    deadline = time.time() + timeout
+    while time.time() < deadline and not when(proc.pid) and proc.poll() is None:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    deadline = time.time() + 20  # nothing of the group outlives it (a helper such as the resource tracker exits just after)
+    while True:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.time() < deadline, f"processes of {args[0]} survived Ctrl-C: " + subprocess.run(
+            ["ps", "-o", "pid,stat,args", "-g", str(proc.pid)], capture_output=True, text=True).stdout
+        time.sleep(0.2)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def worker_processes(pid: int) -> list[int]:
+    """The multiprocessing workers that process `pid` has spawned (its resource tracker left out)."""
+    out = subprocess.run(["ps", "-ww", "--ppid", str(pid), "-o", "pid=,args="], capture_output=True, text=True).stdout  # -ww: whole lines
+    return [int(line.split()[0]) for line in out.splitlines() if "spawn_main" in line]
+
+
 @pytest.fixture(scope="session")
 def reach_dataset(tmp_path_factory):
     """A real 2-episode collection, shared by the read-only tests."""

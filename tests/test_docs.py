@@ -50,7 +50,8 @@ def test_interop_examples_run(reach_dataset, tmp_path, capsys):
                 for line in block.splitlines() if line.startswith("python datagen/convert.py")]
     assert len(commands) == 4
     for args in commands:
-        convert.build_parser().parse_args(args)  # exits on an option that does not exist
+        known = convert.build_parser()._option_string_actions  # the paths are the docs' placeholders: check the options
+        assert all(a in known for a in args if a.startswith("--")), args
         if {"lerobot", "dp3-zarr"} & set(args):
             r = run_cli("convert", *[str(paths.get(a, a)) for a in args])
             assert r.returncode == 0, r.stderr

@@ -22,10 +22,9 @@ if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(
     sys.path.pop(0)  # keep train/ from shadowing installed packages
 
 import argparse
-from pathlib import Path
 
 from stamp_ms.atomic_files import write_failure, write_json_atomic
-from stamp_ms.cli import positive_int, require_device, run_main
+from stamp_ms.cli import input_file, output_dir, output_file, positive_int, require_device, run_main, seed
 from stamp_ms.errors import StampError
 from stamp_ms.rollout import EvaluationAborted
 from train.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit
@@ -35,15 +34,15 @@ from train.trainer import policy_from_checkpoint
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train/eval.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--ckpt", type=Path, required=True, help="latest.pt or best.pt written by train/run.py")
+    p.add_argument("--ckpt", type=input_file, required=True, help="latest.pt or best.pt written by train/run.py")
     p.add_argument("--episodes", type=positive_int, default=100)
     p.add_argument("--num-envs", type=positive_int, default=8, help="parallel environments (capped at --episodes)")
     p.add_argument("--sim", choices=("auto", "workers", "gpu"), default="auto",
                    help="workers: one process per env; gpu: ManiSkill's GPU simulation (needs CUDA); auto: gpu for ManiSkill with --device cuda")
-    p.add_argument("--seed", type=int, default=0, help="selects the evaluation episodes (never the demos' variations)")
-    p.add_argument("--video", type=Path, help="write MP4s (camera | point cloud) of the first --video-episodes episodes here")
+    p.add_argument("--seed", type=seed, default=0, help="selects the evaluation episodes (never the demos' variations)")
+    p.add_argument("--video", type=output_dir, help="write MP4s (camera | point cloud) of the first --video-episodes episodes here")
     p.add_argument("--video-episodes", type=positive_int, default=1)
-    p.add_argument("--json", type=Path, help="write the report here (success_rate, episodes, mean_episode_length, latency_ms, ...)")
+    p.add_argument("--json", type=output_file, help="write the report here (success_rate, episodes, mean_episode_length, latency_ms, ...)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (policy inference)")
     p.add_argument("--max-steps", type=positive_int,
                    help="episode length (default: MetaWorld the dataset's budget; ManiSkill max(registered limit, 1.5 x mean demo length))")

@@ -31,7 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from stamp_ms.atomic_files import write_failure, write_json_atomic
-from stamp_ms.cli import positive_int, probability, require_device, run_main
+from stamp_ms.cli import (Real, fraction, input_file, non_negative_float, non_negative_int, output_dir, positive_float, positive_int,
+                          probability, require_device, run_main, seed)
 from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
 from stamp_ms.models import POLICIES, UNET_PRESETS, PolicyConfig, make_config
@@ -44,7 +45,7 @@ from train.trainer import TrainConfig, Trainer, checkpoint_dataset
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train/run.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--data", type=Path, required=True, help="stamp-ms .h5 dataset (trains on mask/train, evaluates on mask/valid)")
+    p.add_argument("--data", type=input_file, required=True, help="stamp-ms .h5 dataset (trains on mask/train, evaluates on mask/valid)")
     p.add_argument("--policy", choices=POLICIES, default="stamp")
     p.add_argument("--preset", choices=list(UNET_PRESETS), default="paper", help="U-Net size: paper 512/1024/2048, small 128/256/384, tiny 32/64/128")
     p.add_argument("--epochs", type=positive_int, default=3000, help="passes over the training windows")
@@ -52,26 +53,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=positive_int, default=128, help="windows per global batch (split over torchrun processes)")
     p.add_argument("--stretch", type=positive_int, default=TrainConfig.stretch,
                    help="consecutive windows per stretch; their frames are encoded once (1: independent windows, as DP3; docs/stretch-study.md)")
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--warmup-steps", type=int, default=500, help="linear learning-rate warm-up before the cosine decay")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=Path("runs/train"))
+    p.add_argument("--lr", type=positive_float, default=1e-4)
+    p.add_argument("--warmup-steps", type=non_negative_int, default=500, help="linear learning-rate warm-up before the cosine decay")
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--out", type=output_dir, default=Path("runs/train"))
     p.add_argument("--resume", action="store_true", help="continue from OUT/latest.pt")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader worker processes")
     p.add_argument("--save-every", type=positive_int, default=1000, help="steps between latest.pt writes")
-    p.add_argument("--eval-every", type=int, default=200, help="epochs between evaluations (0: only at the end)")
+    p.add_argument("--eval-every", type=non_negative_int, default=200, help="epochs between evaluations (0: only at the end)")
     p.add_argument("--wandb", action="store_true", help="also log the scalars to Weights & Biases (pip install 'stamp-ms[wandb]'; "
                    "WANDB_MODE=offline logs without an account)")
     p.add_argument("--wandb-project", default="stamp-ms", help="W&B project (with --wandb)")
     r = p.add_argument_group("rollout evaluation (DP3 / FlowPolicy protocol)")
-    r.add_argument("--rollout-episodes", type=int, help="episodes per evaluation (default 20 where the dataset says how to rebuild "
+    r.add_argument("--rollout-episodes", type=non_negative_int, help="episodes per evaluation (default 20 where the dataset says how to rebuild "
                    "its environment, as collect.py's files do; 0: held-out action error only)")
     r.add_argument("--rollout-envs", type=positive_int, default=min(8, os.cpu_count() or 1), help="environment worker processes")
-    r.add_argument("--final-episodes", type=int, help="episodes of the final EMA weights for results.json (default 100 as above; 0: none)")
-    r.add_argument("--video-episodes", type=int, default=1, help="videos of the final evaluation's first episodes, in OUT/videos")
+    r.add_argument("--final-episodes", type=non_negative_int, help="episodes of the final EMA weights for results.json (default 100 as above; 0: none)")
+    r.add_argument("--video-episodes", type=non_negative_int, default=1, help="videos of the final evaluation's first episodes, in OUT/videos")
     a = p.add_argument_group("model and ablations (paper Tables III, IV)")
-    a.add_argument("--history", type=int, default=7, help="L_0 history frames (3, 5 or 7); stamp only")
+    a.add_argument("--history", type=positive_int, default=7, help="L_0 history frames (3, 5 or 7); stamp only")
     a.add_argument("--no-pyramid", action="store_true", help="no memory pyramid: only the newest history token")
     a.add_argument("--no-gating", action="store_true", help="fuse read-outs without the gate (f = r)")
     a.add_argument("--no-action-prior", action="store_true", help="no GRU over past actions")
@@ -82,21 +83,21 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--teacher", choices=CHOICES["teacher"], help="stamp: consistency-FM teacher θ⁻ (default eval-ema, the "
                    "evaluation EMA; ema: an EMA of its own with --teacher-decay; stopgrad: the online weights without "
                    "gradient, as Consistency-FM; online: with gradient, as FlowPolicy trains, flowpolicy's default)")
-    a.add_argument("--teacher-decay", type=float, help=f"stamp, --teacher ema: the teacher EMA's constant decay "
+    a.add_argument("--teacher-decay", type=fraction, help=f"stamp, --teacher ema: the teacher EMA's constant decay "
                    f"(default {PolicyConfig.teacher_decay})")
     a.add_argument("--inpaint-prob", type=probability, help=f"stamp: probability that a training sample reveals a prefix "
                    f"of its future actions (default {PolicyConfig.inpaint_prob}; 0: no inpainting, as the baselines)")
-    a.add_argument("--segment-weights", type=float, nargs="+", metavar="W",
+    a.add_argument("--segment-weights", type=non_negative_float, nargs="+", metavar="W",
                    help="stamp: λ^i of eq. 15, one weight per consistency-FM segment (default: uniform)")
     a.add_argument("--policy-set", nargs="+", action="extend", default=[], metavar="FIELD=VALUE",
                    help="set any PolicyConfig field (stamp_ms/models/config.py), e.g. condition=concat num_points=512 "
                    "fuse_frame=false; applied last, on any policy (the diagnosis study's ladder uses it)")
-    a.add_argument("--cfm-delta-t", type=float, help="consistency-FM time step Δt (spec default 0.01; larger learns faster on short CPU runs)")
+    a.add_argument("--cfm-delta-t", type=Real(0.0, 0.5, low_open=True, high_open=True), help="consistency-FM time step Δt (spec default 0.01; larger learns faster on short CPU runs)")
     a.add_argument("--inference-steps", type=positive_int, help="NFE for flow policies (default 1), DDIM steps for dp3 (default 10)")
     a.add_argument("--n-act", type=positive_int, help="actions executed per policy call, from a_t on (default 3 for every policy, "
                    "as DP3 and FlowPolicy on MetaWorld)")
     o = p.add_argument_group("optimisation (DP3 / FlowPolicy: fp32, no clipping)")
-    o.add_argument("--grad-clip", type=float, help="clip the gradient norm to this (default: no clipping)")
+    o.add_argument("--grad-clip", type=positive_float, help="clip the gradient norm to this (default: no clipping)")
     o.add_argument("--bf16", action="store_true", help="bf16 autocast (the consistency loss is still formed in fp32)")
     return p
 
@@ -123,8 +124,6 @@ def policy_config(args: argparse.Namespace) -> PolicyConfig:
     if args.n_act:
         overrides["n_action_steps"] = args.n_act
     if args.cfm_delta_t is not None:
-        if not 0 < args.cfm_delta_t < 0.5:
-            raise StampError(f"--cfm-delta-t must be in (0, 0.5), got {args.cfm_delta_t}")
         overrides["cfm_delta_t"] = args.cfm_delta_t
     overrides.update(parse_field_settings(args.policy_set))
     return make_config(args.policy, args.preset, **overrides)

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from envs.registry import SUITES
+from stamp_ms.cli import paths_unchecked
 from stamp_ms.errors import StampError
 from stamp_ms.models.config import POLICIES
 
@@ -194,11 +195,12 @@ def to_argv(opts: dict[str, Any]) -> list[str]:
 
 
 def parse_argv(kind: str, argv: list[str], where: str) -> argparse.Namespace:
-    """Parse with the program's own parser, so a typo fails before any stage runs, with argparse's message."""
+    """Parse with the program's own parser, so a typo fails before any stage runs, with argparse's message (paths
+    are relative to the study's folder and made by earlier stages: not checked here)."""
     parser = importlib.import_module(STAGE_PROGRAMS[kind]).build_parser()
     err = io.StringIO()
     try:
-        with contextlib.redirect_stderr(err):
+        with contextlib.redirect_stderr(err), paths_unchecked():
             return parser.parse_args(argv)
     except SystemExit:
         lines = err.getvalue().strip().splitlines()

@@ -192,12 +192,18 @@ class Trainer:
     def save(self, name: str) -> Path:
         """Write `name` atomically; a failed write (a full disk) is a StampError saying what the old file still holds."""
         path = self.out / name
+        fh = None
         try:
             self.out.mkdir(parents=True, exist_ok=True)
-            with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-                torch.save(self.checkpoint(), fh)  # through a Python file: ENOSPC is an OSError, not torch's "unexpected pos"
+            with atomic_path(path) as tmp, open(tmp, "wb") as raw:
+                fh = WriteErrorMemo(raw)
+                torch.save(self.checkpoint(), fh)
         except OSError as e:
             raise StampError(self._unsaved(path, e)) from e
+        except RuntimeError:  # torch's zip writer turns a failed write into "unexpected pos" (its file is now closed)
+            if fh is None or fh.error is None:
+                raise
+            raise StampError(self._unsaved(path, fh.error)) from fh.error
         self._saved[name] = self.state.step
         return path
 
@@ -411,6 +417,27 @@ def checkpoint_dataset(info: DatasetInfo) -> dict[str, Any]:
 def _dataset_identity(d: dict[str, Any]) -> dict[str, Any]:
     """What makes two datasets the same for --resume: not the path (a moved file is the same data)."""
     return {k: d.get(k) for k in ("suite", "task", "config", "num_demos")}
+
+
+class WriteErrorMemo:
+    """A binary file whose first failed write is remembered: torch.save's zip writer reports a full disk as
+    RuntimeError("unexpected pos"), and the OSError behind it is what the user needs to read."""
+
+    def __init__(self, fh: Any) -> None:
+        self._fh, self.error = fh, None
+
+    def write(self, data: Any) -> int:
+        try:
+            return self._fh.write(data)
+        except OSError as e:
+            self.error = self.error or e
+            raise
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def tell(self) -> int:
+        return self._fh.tell()
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

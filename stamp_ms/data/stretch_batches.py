@@ -24,6 +24,7 @@ from torch.utils.data import Sampler
 
 from stamp_ms.data.hdf5_format import read_array
 from stamp_ms.data.window_dataset import WindowConfig, WindowDataset, window_indices
+from stamp_ms.errors import StampError
 
 
 class StretchDataset(WindowDataset):
@@ -81,9 +82,9 @@ class EpochBatches(Sampler[list[int]]):
 
     def __init__(self, num_items: int, stretches_per_batch: int, seed: int, rank: int = 0, world_size: int = 1) -> None:
         if stretches_per_batch % world_size:
-            raise ValueError(f"{stretches_per_batch} stretches per batch do not split evenly over {world_size} processes")
+            raise StampError(f"{stretches_per_batch} stretches per batch do not split evenly over {world_size} processes")
         if num_items < stretches_per_batch:
-            raise ValueError(f"the training set has {num_items} stretches, fewer than one batch ({stretches_per_batch}); "
+            raise StampError(f"the training set has {num_items} stretches, fewer than one batch ({stretches_per_batch}); "
                              "lower --batch-size or --stretch, or collect more episodes")
         self.n, self.per_batch, self.seed = num_items, stretches_per_batch, seed
         self.rank, self.world = rank, world_size

@@ -40,6 +40,15 @@ def test_second_run_does_nothing_and_changes_nothing(reach_dataset):
     assert sha(out) == before
 
 
+def test_another_split_of_a_complete_file_is_refused_not_ignored(reach_dataset):
+    out, _ = reach_dataset
+    before = sha(out)
+    r = run_cli("collect", "--task", "reach", "--episodes", "2", "--max-steps", "100", "--valid-fraction", "0.5", "--out", out)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "0 of 2 demos in mask/valid" in r.stderr and "would list 1" in r.stderr and "Nothing was changed" in r.stderr
+    assert sha(out) == before
+
+
 def test_mismatched_settings_are_refused(reach_dataset):
     out, _ = reach_dataset
     before = sha(out)
@@ -93,7 +102,7 @@ def test_bad_arguments_fail_clearly(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     r = run_cli("collect", "--task", "reach", "--episodes", "1", "--out", blocker / "x.h5")
-    assert r.returncode == 2 and "cannot create the output folder" in r.stderr
+    assert r.returncode == 2 and f"argument --out: {blocker} is a file, so {blocker / 'x.h5'} cannot be created under it" in r.stderr
     r = run_cli("collect", "--task", "reach", "--episodes", "1", "--out", tmp_path / "x.txt")
     assert r.returncode == 2 and ".h5" in r.stderr
     r = run_cli("collect", "--task", "reach", "--episodes", "1", "--crop-low", "0", "0", "5", "--crop-high", "1", "1", "1", "--out", tmp_path / "x.h5")

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -44,7 +45,8 @@ def test_dp3_zarr_converts_and_trains(tmp_path):
                         "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "no rollout evaluation" in r.stderr and (tmp_path / "run" / "latest.pt").exists()
-    assert not (tmp_path / "run" / "results.json").exists()
+    results = json.loads((tmp_path / "run" / "results.json").read_text())  # the held-out error only: no success rates
+    assert "paper_style" not in results and "final_ema" not in results and results["steps"] == 2
     r = subprocess.run([sys.executable, "train/run.py", "--data", str(out), "--preset", "tiny", "--rollout-episodes", "2",
                         "--out", str(tmp_path / "asked")], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 2 and "does not say how its environment was built" in r.stderr  # asked for: an error

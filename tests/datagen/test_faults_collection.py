@@ -14,7 +14,7 @@ from envs import make_env, suite_class
 from stamp_ms.atomic_files import sweep_stale_temps, write_text_atomic
 from stamp_ms.errors import StampError
 from stamp_ms.output_lock import exclusive_output, lock_path
-from tests.conftest import REPO, run_cli
+from tests.conftest import REPO, ctrl_c, run_cli
 
 REACH = ("--task", "reach", "--max-steps", "100")
 
@@ -39,6 +39,16 @@ def test_second_collection_into_the_same_output_refuses_at_once(tmp_path):
     assert time.time() - t0 < 60  # refused at start, not after collecting
     assert first.wait(timeout=600) == 0
     assert not lock_path(out).exists()
+
+
+def test_ctrl_c_with_workers_keeps_the_parts_and_prints_one_message(tmp_path):
+    out = tmp_path / "r.h5"
+    r = ctrl_c(["datagen/collect.py", *REACH, "--episodes", "6", "--workers", "2", "--out", out],
+               when=lambda pid: PartsDir(out).exists() and len(PartsDir(out).done()) >= 1)
+    assert r.returncode == 130, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr[-3000:]
+    assert f"interrupted: finished episodes are kept in {out}.parts; run the same command again to resume" in r.stderr
+    assert len(PartsDir(out).done()) >= 1 and not out.exists()
 
 
 def test_second_training_into_the_same_out_refuses(tmp_path, reach_dataset):

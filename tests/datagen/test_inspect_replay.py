@@ -1,7 +1,9 @@
 import json
+import subprocess
+import sys
 
 from datagen.replay import replay_demo
-from tests.conftest import run_cli
+from tests.conftest import REPO, run_cli
 
 
 def test_replay_of_a_collected_demo_succeeds_exactly(reach_dataset):
@@ -28,3 +30,12 @@ def test_inspect_names_a_corrupt_file(tmp_path):
     bad.write_bytes(b"not hdf5 at all")
     r = run_cli("inspect", bad)
     assert r.returncode == 2 and "corrupt" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_reader_that_stops_early_ends_inspect_quietly(reach_dataset):
+    """`inspect.py FILE | head`: the reader has gone before inspect writes (here `true`, at once)."""
+    out, _ = reach_dataset
+    r = subprocess.run(["bash", "-c", f"{sys.executable} datagen/inspect.py {out} | true; echo ${{PIPESTATUS[0]}} >&2"], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    assert "Traceback" not in r.stderr and "BrokenPipeError" not in r.stderr, r.stderr
+    assert r.stderr.split()[-1] == "141"  # as a C tool killed by SIGPIPE: `set -o pipefail` sees it

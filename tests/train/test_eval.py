@@ -1,5 +1,6 @@
 """train/eval.py and the rollout evaluator on real MetaWorld: report schema, seeds vs --num-envs, errors."""
 
+import gc
 import json
 import os
 import signal
@@ -15,7 +16,7 @@ import torch
 from stamp_ms.models import make_config
 from envs.batched import WorkerPoolEnv
 from stamp_ms.rollout import EvaluationAborted, PolicyAgent, run_episodes
-from tests.conftest import REPO
+from tests.conftest import REPO, ctrl_c, worker_processes
 from train.evaluation import RolloutEvaluator, eval_seeds, rollout_spec
 from train.trainer import TrainConfig, Trainer, load_checkpoint, policy_from_checkpoint
 
@@ -102,6 +103,20 @@ def test_corrupt_or_foreign_checkpoints_are_refused_clearly(checkpoint, tmp_path
         assert r.returncode == 2 and "no CUDA device is visible" in r.stderr
 
 
+def test_ctrl_c_while_the_workers_start_prints_one_message(checkpoint):
+    """Ctrl-C while the workers import (seconds on 2 cores): they ignore it from birth, the parent reports it. (The
+    parent ignores it too while it hands a worker its start-up data: the press comes once the parent hears it again.)"""
+
+    def workers_importing(pid: int) -> bool:
+        with open(f"/proc/{pid}/status") as f:
+            ignored = int(f.read().split("SigIgn:")[1].split()[0], 16)
+        return len(worker_processes(pid)) == 2 and not ignored & (1 << (signal.SIGINT - 1))
+
+    r = ctrl_c(["train/eval.py", "--ckpt", checkpoint, "--episodes", 20, "--num-envs", 2], when=workers_importing)
+    assert r.returncode == 130 and r.stderr.rstrip().endswith("interrupted"), r.stderr[-3000:]
+    assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr[-3000:]
+
+
 class KillingPool(WorkerPoolEnv):
     """Real worker processes; `kill -9` of worker 1 right before the steps listed in `kill_at` (counted over the run)."""
 
@@ -117,7 +132,7 @@ class KillingPool(WorkerPoolEnv):
         return super().step(actions)
 
 
-def test_a_worker_killed_mid_evaluation_is_restarted_and_its_episode_rerun(checkpoint):
+def test_a_worker_killed_mid_evaluation_is_restarted_and_its_episode_rerun(checkpoint, capfd):
     policy, ck = policy_from_checkpoint(checkpoint)
     spec = rollout_spec(ck, max_steps=6)
     seeds = eval_seeds(0, 3)
@@ -130,6 +145,8 @@ def test_a_worker_killed_mid_evaluation_is_restarted_and_its_episode_rerun(check
         finally:
             env.close()
     clean, killed = runs["clean"], runs["killed"]
+    gc.collect()  # a pool discarded untidily would print from its __del__
+    assert "Traceback" not in capfd.readouterr().err  # the workers' too: they write to the same descriptor
     assert killed.restarts == 2 and clean.restarts == 0 and killed.summary()["worker_restarts"] == 2
     assert [e.index for e in killed.episodes] == [0, 1, 2] and all(e.length == 6 for e in killed.episodes)
     assert max(e.attempts for e in killed.episodes) >= 2

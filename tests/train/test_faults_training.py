@@ -232,6 +232,38 @@ def test_a_full_disk_while_saving_keeps_the_previous_checkpoint(small_dataset, t
     assert not list(out.glob(".tmp-*"))
 
 
+@pytest.fixture
+def small_filesystem(tmp_path):
+    """A real 2 MiB filesystem (tmpfs; needs root, as CI has): torch's zip writer meets ENOSPC in the middle of a
+    checkpoint, which /dev/full (failing at the first write) does not reproduce."""
+    mount = tmp_path / "small"
+    mount.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_a_full_disk_in_the_middle_of_a_checkpoint_is_a_clear_error(small_dataset, small_filesystem):
+    out = small_filesystem / "run"
+    r = train_cli("--data", small_dataset, *TINY, "--steps", 2, "--out", out)
+    assert r.returncode == 2, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert re.search(rf"the disk is full while writing {re.escape(str(out))}/(best|latest)\.pt at step 2; no .* was written",
+                     r.stderr), r.stderr[-3000:]
+    assert "Free space on that disk" in r.stderr
+    assert not list(out.glob(".tmp-*"))
+
+
+def test_a_batch_larger_than_the_training_set_is_refused_before_anything_is_written(small_dataset, tmp_path):
+    out = tmp_path / "run"
+    r = train_cli("--data", small_dataset, *TINY, "--batch-size", 4096, "--steps", 2, "--out", out)
+    assert r.returncode == 2, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr and "fewer than one batch" in r.stderr and "lower --batch-size" in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_full_disk_while_logging_is_a_clear_error(small_dataset, tmp_path):
     """metrics.jsonl on a full disk (a link to /dev/full: every write fails with ENOSPC)."""
     out = tmp_path / "run"

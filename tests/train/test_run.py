@@ -41,7 +41,7 @@ def test_training_with_rollouts_writes_the_report(small_dataset, tmp_path):
 def test_options_build_each_policys_own_preset():
     """Issue #9: flowpolicy trains as FlowPolicy (online teacher, no inpainting) unless STAMP's options are given,
     which the baselines refuse; every option the Makefile's demo passes still parses."""
-    parse = lambda *a: build_parser().parse_args(["--data", "x.h5", *a])
+    parse = lambda *a: build_parser().parse_args(["--data", __file__, *a])  # --data must exist: any file parses
     fp = policy_config(parse("--policy", "flowpolicy"))
     assert (fp.teacher, fp.inpaint_prob, fp.n_action_steps, fp.horizon_past) == ("online", 0.0, 3, 1)
     stamp = policy_config(parse("--teacher", "stopgrad", "--time-index", "window", "--n-act", "4"))
@@ -59,7 +59,7 @@ def test_options_build_each_policys_own_preset():
     assert args.grad_clip == 1.0 and args.bf16 and parse().grad_clip is None and not parse().bf16
     makefile = (Path(REPO) / "Makefile").read_text()
     line = re.search(r"train/run\.py (.*?)\$\(if", makefile, re.S).group(1).replace("\\\n", " ")
-    demo = build_parser().parse_args(line.replace("$(DEMO)", "runs/demo").split() + ["--resume"])
+    demo = build_parser().parse_args(line.replace("$(DEMO)/button-press.h5", __file__).replace("$(DEMO)", "runs/demo").split() + ["--resume"])
     assert demo.cfm_delta_t == 0.1 and demo.lr == 2e-3 and demo.stretch == 16
     assert parse().stretch == TrainConfig.stretch == 4  # docs/stretch-study.md
 
@@ -67,7 +67,7 @@ def test_options_build_each_policys_own_preset():
 def test_issue23_switches_and_field_settings():
     """Issue #23: the teacher's own EMA, time index none, inpainting and lambda^i as options; --policy-set reads each
     field as its type and refuses what is not a field or not of its type."""
-    parse = lambda *a: build_parser().parse_args(["--data", "x.h5", *a])
+    parse = lambda *a: build_parser().parse_args(["--data", __file__, *a])  # --data must exist: any file parses
     s = policy_config(parse("--teacher", "ema", "--teacher-decay", "0.9", "--time-index", "none", "--inpaint-prob", "0",
                             "--segment-weights", "1", "3"))
     assert (s.teacher, s.teacher_decay, s.time_embedding, s.inpaint_prob, s.cfm_segment_weights) == ("ema", 0.9, False, 0.0, (1.0, 3.0))

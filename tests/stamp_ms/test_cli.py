@@ -1,0 +1,115 @@
+"""Every numeric or path option of every command refuses bad values while parsing: exit 2, a message naming the option,
+no traceback, nothing created. The options are read from each command's parser, so a new option is covered (or the
+first test fails because it uses a bare int, float or Path)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from stamp_ms.cli import ExistingPath, Integer, OutputPath, Real, sample_file, sample_folder
+from tests.conftest import REPO
+
+COMMANDS = ["datagen/collect.py", "datagen/inspect.py", "datagen/convert.py", "datagen/recloud.py", "train/run.py",
+            "train/eval.py", "train/study.py", "bench/datagen.py", "bench/eval_throughput.py", "bench/fps.py",
+            "bench/latency.py", "bench/maniskill.py", "bench/train_throughput.py"]
+CHECKED = (Integer, Real, ExistingPath, OutputPath)
+UNCHECKED = (int, float, Path, str)  # free text (task names, devices) has type None and is checked where it is used
+
+
+def build_parser(command: str) -> argparse.ArgumentParser:
+    spec = importlib.util.spec_from_file_location(command.replace("/", "_")[:-3], os.path.join(REPO, command))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(module)
+    return module.build_parser()
+
+
+def value_actions(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()):
+    """(argv prefix, action) for every action that takes a value, sub-commands included."""
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for name, sub in a.choices.items():
+                yield from value_actions(sub, prefix + (name,))
+        elif a.nargs != 0 and not isinstance(a, argparse._HelpAction):
+            yield prefix, a
+
+
+def argv_for(prefix: tuple[str, ...], a: argparse.Action, value: str) -> list[str]:
+    fill = [] if a.nargs in (None, "?", "+", "*") else ["0"] * (int(a.nargs) - 1)
+    if not a.option_strings:
+        return [*prefix, value, *fill]
+    if fill:
+        return [*prefix, a.option_strings[-1], value, *fill]
+    return [*prefix, f"{a.option_strings[-1]}={value}"]  # "=": a value such as -inf is not read as an option
+
+
+def option_name(a: argparse.Action) -> str:
+    return a.option_strings[-1] if a.option_strings else (a.metavar or a.dest)
+
+
+@pytest.fixture(scope="module")
+def parsers() -> dict[str, argparse.ArgumentParser]:
+    return {c: build_parser(c) for c in COMMANDS}
+
+
+def test_every_value_option_is_checked(parsers) -> None:
+    counts = {}
+    for command, parser in parsers.items():
+        for prefix, a in value_actions(parser):
+            label = f"{command} {' '.join(prefix)} {option_name(a)}"
+            assert not isinstance(a.type, type) or a.type not in UNCHECKED, \
+                f"{label} uses type={a.type.__name__}: use a type from stamp_ms/cli.py"
+            counts[command] = counts.get(command, 0) + isinstance(a.type, CHECKED)
+    assert all(counts[c] > 0 for c in COMMANDS), counts
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_bad_values_are_refused_while_parsing(parsers, command, tmp_path, capsys) -> None:
+    parser = parsers[command]
+    expected = {sample_file(tmp_path), sample_folder(tmp_path)}
+    tried = 0
+    for prefix, a in value_actions(parser):
+        if not isinstance(a.type, CHECKED):
+            continue
+        for bad in a.type.bad_values(tmp_path):
+            argv = argv_for(prefix, a, bad)
+            with pytest.raises(SystemExit) as e:
+                parser.parse_args(argv)
+            err = capsys.readouterr().err
+            assert e.value.code == 2, argv
+            assert option_name(a) in err and "Traceback" not in err, (argv, err)
+            tried += 1
+    assert tried > 0
+    assert set(tmp_path.iterdir()) == expected, "parsing created files"
+
+
+def run(command: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": REPO}
+    return subprocess.run([sys.executable, os.path.join(REPO, command), *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.mark.parametrize("command,args", [
+    ("datagen/collect.py", ["--task", "reach", "--episodes", "1", "--out", "new.h5", "--seed", "-1"]),
+    ("train/run.py", ["--data", "a file", "--out", "run", "--lr", "nan"]),
+    ("train/run.py", ["--data", "a file", "--out", "run", "--lr", "-1"]),
+    ("train/run.py", ["--data", "a file", "--out", "run", "--workers", "-1"]),
+    ("train/run.py", ["--data", "a file", "--out", "a file"]),
+    ("train/eval.py", ["--ckpt", "a folder", "--json", "report.json"]),
+    ("train/study.py", ["run", "a file", "--out", "study", "--num-cpus", "0"]),
+])
+def test_a_bad_value_creates_nothing(tmp_path, command, args) -> None:
+    """The issue's cases, as a user runs them: the refusal comes before any folder or .parts is made."""
+    sample_file(tmp_path), sample_folder(tmp_path)
+    before = sorted(tmp_path.rglob("*"))
+    r = run(command, *args, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and "error:" in r.stderr, r.stderr
+    assert sorted(tmp_path.rglob("*")) == before
