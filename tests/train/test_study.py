@@ -58,6 +58,11 @@ def test_shipped_studies_plan_with_the_programs_own_parsers(name):
     assert {s.kind for s in stages} == {"collect", "train", "eval"}
     ids = {s.id for s in stages}
     assert len(ids) == len(stages) and all(set(s.needs) <= ids for s in stages)
+    if name == "cpu":  # docs/results/cpu-study.md ran at stretch 16 (the default then, 4 now): the file says so
+        for s in (s for s in stages if s.kind == "train"):
+            assert s.argv[s.argv.index("--stretch") + 1] == "16" and s.argv[s.argv.index("--n-act") + 1] == "3"
+            if "--policy stamp" in " ".join(s.argv):
+                assert s.argv[s.argv.index("--teacher") + 1] == "eval-ema"
     if name == "paper":  # the paper's protocol: 34 MetaWorld + 3 Adroit tasks, 3 policies, seeds 0-2
         assert [len(g.tasks) for g in cfg.groups] == [21, 4, 4, 5, 3] and cfg.num_runs == 333
 
