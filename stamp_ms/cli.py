@@ -90,19 +90,33 @@ def paths_unchecked() -> Iterator[None]:
         _paths_checked = before
 
 
-class ExistingPath:
-    """A file or folder (kind) that exists and can be read."""
+class PathOption:
+    """A path option naming a file, a folder or either (kind); `check` refuses what does not fit."""
+
+    role = ""
 
     def __init__(self, kind: str) -> None:
         self.kind = kind
-        self.__name__ = f"existing {kind}"
+        self.__name__ = f"{self.role} {kind}"
 
     def __call__(self, text: str) -> Path:
-        p = Path(text)
         if not text:
             raise argparse.ArgumentTypeError("expected a path, got an empty string")
-        if not _paths_checked:
-            return p
+        p = Path(text)
+        if _paths_checked:
+            self.check(p, text)
+        return p
+
+    def check(self, p: Path, text: str) -> None:
+        raise NotImplementedError
+
+
+class ExistingPath(PathOption):
+    """A file or folder (kind) that exists and can be read."""
+
+    role = "existing"
+
+    def check(self, p: Path, text: str) -> None:
         if not p.exists():
             raise argparse.ArgumentTypeError(f"{text} does not exist")
         if self.kind == "file" and p.is_dir():
@@ -111,27 +125,19 @@ class ExistingPath:
             raise argparse.ArgumentTypeError(f"{text} is a file; a folder is expected")
         if not os.access(p, os.R_OK):
             raise argparse.ArgumentTypeError(f"{text} cannot be read (permissions)")
-        return p
 
     def bad_values(self, tmp: Path) -> list[str]:
         wrong_kind = {"file": [str(sample_folder(tmp))], "folder": [str(sample_file(tmp))], "path": []}[self.kind]
         return ["", str(tmp / "no such file.h5")] + wrong_kind
 
 
-class OutputPath:
+class OutputPath(PathOption):
     """A file or folder (kind) to create or add to: not a folder where a file is wanted nor the other way round, under a
     folder that exists or can be created."""
 
-    def __init__(self, kind: str) -> None:
-        self.kind = kind
-        self.__name__ = f"output {kind}"
+    role = "output"
 
-    def __call__(self, text: str) -> Path:
-        p = Path(text)
-        if not text:
-            raise argparse.ArgumentTypeError("expected a path, got an empty string")
-        if not _paths_checked:
-            return p
+    def check(self, p: Path, text: str) -> None:
         if self.kind == "folder" and p.exists() and not p.is_dir():
             raise argparse.ArgumentTypeError(f"{text} is a file; a folder is expected (choose another path)")
         if self.kind == "file" and p.is_dir():
@@ -143,7 +149,6 @@ class OutputPath:
                 if not os.access(parent, os.W_OK | os.X_OK):
                     raise argparse.ArgumentTypeError(f"{parent} is not writable, so {text} cannot be created")
                 break
-        return p
 
     def bad_values(self, tmp: Path) -> list[str]:
         f = sample_file(tmp)
