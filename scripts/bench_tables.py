@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms.doc_blocks import fill_block
 
 REPO = Path(__file__).resolve().parents[1]
 START, END = "<!-- bench-tables:start -->", "<!-- bench-tables:end -->"
@@ -66,11 +67,10 @@ def main() -> int:
     p.add_argument("--check", action="store_true", help="exit 1 if the README's tables differ from the JSON")
     args = p.parse_args()
     text = args.readme.read_text()
-    if START not in text or END not in text:
+    new = fill_block(text, START, END, render(args.latency, args.eval))
+    if new is None:
         print(f"{args.readme} has no {START} ... {END} block to fill", file=sys.stderr)
         return 1
-    before, rest = text.split(START, 1)
-    new = f"{before}{START}\n{render(args.latency, args.eval)}\n{END}{rest.split(END, 1)[1]}"
     if args.check:
         if new != text:
             print(f"{args.readme}'s benchmark tables differ from {args.latency} / {args.eval}; "

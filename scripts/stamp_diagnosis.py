@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms.doc_blocks import fill_block
 from stamp_ms.source_version import stage_commits
 from train.study_plan import StudyConfig, load_study, run_dir
 from train.study_stages import read_json
@@ -232,12 +233,11 @@ def main() -> int:
         plot_curves(runs, cfg, args.figures / "teacher.png", list(TEACHERS) + list(TIMES)[1:], "STAMP: teacher, Δt and time index")
         print(f"wrote {args.figures / 'ladder.png'}, {args.figures / 'teacher.png'}")
     if args.markdown:
-        doc = args.markdown.read_text()
-        if START not in doc or END not in doc:
+        doc = fill_block(args.markdown.read_text(), START, END, text)
+        if doc is None:
             print(f"error: {args.markdown} lacks the markers {START} ... {END}", file=sys.stderr)
             return 2
-        head, rest = doc.split(START)
-        write_text_atomic(args.markdown, f"{head}{START}\n{text}\n{END}{rest.split(END)[1]}")
+        write_text_atomic(args.markdown, doc)
         print(f"wrote {args.markdown}")
     return 0
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
+from stamp_ms.doc_blocks import fill_block
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -152,10 +153,11 @@ def main() -> int:
     text = table(rows, args)
     print(text)
     if args.markdown:
-        doc = args.markdown.read_text()
         start, end = "<!-- study table: scripts/stretch_study.py -->", "<!-- end study table -->"
-        head, rest = doc.split(start)
-        write_text_atomic(args.markdown, f"{head}{start}\n{text}\n{end}{rest.split(end)[1]}")
+        doc = fill_block(args.markdown.read_text(), start, end, text)
+        if doc is None:
+            raise ValueError(f"{args.markdown} lacks the markers {start} ... {end}")
+        write_text_atomic(args.markdown, doc)
         print(f"wrote {args.markdown}")
     return 0
 
