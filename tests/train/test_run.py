@@ -77,8 +77,9 @@ def test_issue23_switches_and_field_settings():
     for bad, match in ((("--policy-set", "num_points=many"), "int"), (("--policy-set", "colour=red"), "FIELD=VALUE"),
                        (("--policy-set", "policy=dp3"), "FIELD=VALUE"), (("--policy-set", "fuse_frame=maybe"), "bool"),
                        (("--policy-set", "condition=concat"), "memory condition"), (("--segment-weights", "1"), "one per segment"),
-                       (("--teacher-decay", "1.5"), "teacher_decay")):
+                       (("--policy-set", "teacher_decay=1.5"), "teacher_decay")):
         with pytest.raises(StampError, match=match):
             policy_config(parse(*bad))
-    with pytest.raises(SystemExit):
-        parse("--inpaint-prob", "1.5")
+    for bad in (("--inpaint-prob", "1.5"), ("--teacher-decay", "1.5")):  # refused while parsing (stamp_ms/cli.py)
+        with pytest.raises(SystemExit):
+            parse(*bad)
