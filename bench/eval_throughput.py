@@ -31,8 +31,9 @@ from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.data import read_info
 from stamp_ms.models import POLICIES, make_config
-from train.evaluation import RolloutEvaluator, rollout_spec
-from train.trainer import TrainConfig, Trainer, checkpoint_dataset
+from train.rollout.evaluation import RolloutEvaluator, rollout_spec
+from train.trainer import TrainConfig, Trainer
+from stamp_ms.checkpoint import checkpoint_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,9 +24,10 @@ import numpy as np
 import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
-from envs.batched import BatchedEnv, EpisodeStart, WorkerPoolEnv
+from envs.batched import BatchedEnv, EpisodeStart
+from envs.worker_pool import WorkerPoolEnv
 from envs.registry import suite_class
-from envs.vector_env import RolloutSpec
+from envs.env_spec import RolloutSpec
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.models import make_config, make_policy

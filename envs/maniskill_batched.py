@@ -24,7 +24,7 @@ from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 from envs.batched import BatchedEnv, BatchStep, EpisodeStart
 from envs.maniskill_env import ManiSkillEnv, env_kwargs
 from envs.maniskill_wrapper import PointCloudWrapper
-from envs.vector_env import RolloutSpec
+from envs.env_spec import RolloutSpec
 from stamp_ms.errors import StampError
 from stamp_ms.pointcloud import CropBox
 

@@ -26,9 +26,9 @@ import argparse
 from stamp_ms.atomic_files import write_failure, write_json_atomic
 from stamp_ms.cli import input_file, output_dir, output_file, positive_int, require_device, run_main, seed
 from stamp_ms.errors import StampError
-from stamp_ms.rollout import EvaluationAborted
-from train.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit
-from train.trainer import policy_from_checkpoint
+from train.rollout.runner import EvaluationAborted
+from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit
+from stamp_ms.checkpoint import policy_from_checkpoint
 
 
 def build_parser() -> argparse.ArgumentParser:

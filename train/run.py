@@ -28,18 +28,19 @@ import argparse
 import json
 from dataclasses import fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from stamp_ms.atomic_files import write_failure, write_json_atomic
 from stamp_ms.cli import (Real, fraction, input_file, non_negative_float, non_negative_int, output_dir, positive_float, positive_int,
                           probability, require_device, run_main, seed)
 from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
-from stamp_ms.models import POLICIES, UNET_PRESETS, PolicyConfig, make_config
+from stamp_ms.models import POLICIES, UNET_PRESETS, Policy, PolicyConfig, make_config
 from stamp_ms.models.config import CHOICES
 from stamp_ms.output_lock import exclusive_output
-from train.evaluation import RolloutEvaluator, format_table, rollout_spec
-from train.trainer import TrainConfig, Trainer, checkpoint_dataset
+from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec
+from train.trainer import TrainConfig, Trainer
+from stamp_ms.checkpoint import checkpoint_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -177,13 +178,8 @@ def train(args: argparse.Namespace, tcfg: TrainConfig, pcfg: PolicyConfig) -> in
     if latest.exists() and not args.resume:
         raise StampError(f"{latest} exists; pass --resume to continue it, or choose another --out (nothing was overwritten)")
     evaluator = make_evaluator(args) if int(os.environ.get("RANK", 0)) == 0 else None
-    rollouts = None
-    if evaluator is not None and args.rollout_episodes:
-        def rollouts(policy, epoch: int) -> dict[str, float]:
-            res = evaluator.run(policy, args.rollout_episodes, args.seed, desc=f"rollouts (epoch {epoch})")
-            return {"success_rate": res.success_rate, "mean_episode_length": res.summary()["mean_episode_length"]}
     try:
-        trainer = Trainer(tcfg, pcfg, rollout_hook=rollouts)
+        trainer = Trainer(tcfg, pcfg, rollout_hook=rollout_hook(evaluator, args))
         if args.resume:
             if not latest.exists():
                 raise StampError(f"--resume: {latest} does not exist")
@@ -200,11 +196,20 @@ def train(args: argparse.Namespace, tcfg: TrainConfig, pcfg: PolicyConfig) -> in
     return 0
 
 
+def rollout_hook(evaluator: RolloutEvaluator | None, args: argparse.Namespace) -> Callable[[Policy, int], dict[str, float]] | None:
+    """Training's rollouts at each evaluation (--rollout-episodes), or None without them."""
+    if evaluator is None or not args.rollout_episodes:
+        return None
+
+    def rollouts(policy: Policy, epoch: int) -> dict[str, float]:
+        res = evaluator.run(policy, args.rollout_episodes, args.seed, desc=f"rollouts (epoch {epoch})")
+        return {"success_rate": res.success_rate, "mean_episode_length": res.summary()["mean_episode_length"]}
+    return rollouts
+
+
 def make_evaluator(args: argparse.Namespace) -> RolloutEvaluator | None:
     """Worker envs for the rollouts, built before training so that a dataset that cannot be rolled out fails
     (rollouts asked for) or says so (the defaults) before any time is spent."""
-    if any(v is not None and v < 0 for v in (args.rollout_episodes, args.final_episodes, args.video_episodes)):
-        raise StampError("--rollout-episodes, --final-episodes and --video-episodes must be >= 0")
     asked = bool(args.rollout_episodes or args.final_episodes)  # a non-zero count given on the command line
     args.rollout_episodes = 20 if args.rollout_episodes is None else args.rollout_episodes
     args.final_episodes = 100 if args.final_episodes is None else args.final_episodes

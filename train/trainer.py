@@ -6,8 +6,7 @@ process and sliced per rank. So `--resume` continues exactly, and DDP over W
 processes trains like one process on the same global batch. As DP3 and
 FlowPolicy train: fp32 and no gradient clipping unless asked for (spec §8).
 
-A checkpoint carries `format` (CKPT_FORMAT). An older one is migrated on load
-where that is exact, else refused with what to do (`migrate_checkpoint`).
+The checkpoint file itself (format, migration, loading) is stamp_ms/checkpoint.py.
 """
 
 from __future__ import annotations
@@ -15,7 +14,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import pickle
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -29,17 +27,16 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from stamp_ms.atomic_files import atomic_path, write_failure, write_text_atomic
+from stamp_ms.atomic_files import write_failure, write_text_atomic
+from stamp_ms.checkpoint import CKPT_FORMAT, checkpoint_dataset, dataset_identity, load_checkpoint, write_checkpoint
 from stamp_ms.config_diff import config_differences
-from stamp_ms.data import DatasetInfo, MinMaxNormalizer, WindowDataset, read_info
+from stamp_ms.data import MinMaxNormalizer, WindowDataset, read_info
 from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
 from stamp_ms.learning_curve import plot_learning_curve
 from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
 from stamp_ms.models.consistency_fm import FlowNoise
 
-CKPT_FORMAT = 3  # 2: a point-cloud normaliser in the policy; DP3-protocol baselines (issue #9). 3: the condition
-# switch and the teacher's own EMA (issue #23; what format 2 called teacher "ema" is "eval-ema")
 # The training options that decide the batches and the optimiser's steps: a resume that changed one would not
 # continue the run (the step count and where logs and checkpoints go may change).
 RESUME_FIELDS = ("batch_size", "stretch", "seed", "lr", "betas", "weight_decay", "warmup_steps", "grad_clip", "bf16")
@@ -192,18 +189,11 @@ class Trainer:
     def save(self, name: str) -> Path:
         """Write `name` atomically; a failed write (a full disk) is a StampError saying what the old file still holds."""
         path = self.out / name
-        fh = None
         try:
             self.out.mkdir(parents=True, exist_ok=True)
-            with atomic_path(path) as tmp, open(tmp, "wb") as raw:
-                fh = WriteErrorMemo(raw)
-                torch.save(self.checkpoint(), fh)
+            write_checkpoint(self.checkpoint(), path)
         except OSError as e:
             raise StampError(self._unsaved(path, e)) from e
-        except RuntimeError:  # torch's zip writer turns a failed write into "unexpected pos" (its file is now closed)
-            if fh is None or fh.error is None:
-                raise
-            raise StampError(self._unsaved(path, fh.error)) from fh.error
         self._saved[name] = self.state.step
         return path
 
@@ -221,7 +211,7 @@ class Trainer:
 
     def load(self, path: str | os.PathLike) -> None:
         ck = load_checkpoint(path)
-        diffs = config_differences(_dataset_identity(ck["dataset"]), _dataset_identity(self.checkpoint_dataset()))
+        diffs = config_differences(dataset_identity(ck["dataset"]), dataset_identity(self.checkpoint_dataset()))
         if diffs:
             raise StampError(f"{path} was trained on another dataset ({ck['dataset'].get('path')}):\n  " + "\n  ".join(diffs)
                              + f"\nResume with --data {ck['dataset'].get('path')}, or choose another --out.")
@@ -232,9 +222,10 @@ class Trainer:
         run_shaping = lambda tcfg: json.loads(json.dumps({k: tcfg.get(k) for k in RESUME_FIELDS}))  # tuples as lists
         diffs = config_differences(run_shaping(ck["train_config"]), run_shaping(self.tcfg.to_dict()))
         if diffs:
+            old_stretch = ck["train_config"].get("stretch") == 16 and self.tcfg.stretch == 4
             raise StampError(f"{path} was trained with other training options:\n  " + "\n  ".join(diffs)
-                             + "\nResume with the existing values (a run from before --stretch defaulted to 4 needs "
-                               "--stretch 16), or choose another --out.")
+                             + "\nResume with the existing values" + (" (a run from before --stretch defaulted to 4 needs "
+                               "--stretch 16)" if old_stretch else "") + ", or choose another --out.")
         self.policy.load_state_dict(ck["model"])
         self.ema.load_state_dict(ck["ema"])
         if self.teacher_ema is not None:
@@ -405,95 +396,3 @@ class Trainer:
             except OSError as e:
                 raise StampError(self._unlogged(str(self.out / "learning_curve.png"), e)) from e
         return metrics
-
-
-def checkpoint_dataset(info: DatasetInfo) -> dict[str, Any]:
-    """The dataset's metadata a checkpoint carries: how to rebuild its environment (and its episode length),
-    and its identity for --resume."""
-    return {"path": info.path, "suite": info.suite, "task": info.task, "env_args": info.env_args,
-            "config": info.config, "num_demos": info.num_demos, "total_steps": info.total}
-
-
-def _dataset_identity(d: dict[str, Any]) -> dict[str, Any]:
-    """What makes two datasets the same for --resume: not the path (a moved file is the same data)."""
-    return {k: d.get(k) for k in ("suite", "task", "config", "num_demos")}
-
-
-class WriteErrorMemo:
-    """A binary file whose first failed write is remembered: torch.save's zip writer reports a full disk as
-    RuntimeError("unexpected pos"), and the OSError behind it is what the user needs to read."""
-
-    def __init__(self, fh: Any) -> None:
-        self._fh, self.error = fh, None
-
-    def write(self, data: Any) -> int:
-        try:
-            return self._fh.write(data)
-        except OSError as e:
-            self.error = self.error or e
-            raise
-
-    def flush(self) -> None:
-        self._fh.flush()
-
-    def tell(self) -> int:
-        return self._fh.tell()
-
-
-def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a checkpoint without running code: `weights_only=True` unpickles tensors and plain data only
-    (all a stamp-ms checkpoint holds), so a file carrying other objects is refused, never executed."""
-    p = Path(path)
-    if not p.exists():
-        raise StampError(f"checkpoint {p} does not exist")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise StampError(f"{p} was refused: it holds Python objects other than tensors and plain data, and loading "
-                         "it could run code. stamp-ms checkpoints never do; use one written by train/run.py.") from e
-    except Exception as e:  # torch raises several types for a damaged file
-        raise StampError(f"{p} is not a readable checkpoint ({type(e).__name__}: {e}); it may be truncated") from e
-    if not isinstance(ck, dict) or ck.get("format") not in (1, 2, CKPT_FORMAT) or "policy_config" not in ck:
-        raise StampError(f"{p} is not a stamp-ms checkpoint (format {CKPT_FORMAT})")
-    return migrate_checkpoint(ck, p)
-
-
-def migrate_checkpoint(ck: dict[str, Any], path: Path) -> dict[str, Any]:
-    """An older checkpoint in the current format, as robomimic's `update_config` does, where that is exact; else refused."""
-    if ck["format"] == 1:
-        ck = _format1_to_2(ck, path)
-    if ck["format"] == 2:
-        ck = _format2_to_3(ck)
-    return ck
-
-
-def _format1_to_2(ck: dict[str, Any], path: Path) -> dict[str, Any]:
-    """Format 1 had no point-cloud normaliser and built the baselines another way (a fuse layer, a horizon from a_t).
-    A format-1 stamp is exact in format 2: an identity point normaliser (low -1, high 1) and the new config fields at
-    their defaults compute what it computed. A format-1 dp3 / flowpolicy is not the published baseline and its weights
-    do not fit the current one: it is refused."""
-    policy = ck["policy_config"].get("policy")
-    if policy != "stamp":
-        raise StampError(f"{path} is a format-1 {policy} checkpoint, written before {policy} followed its own repository "
-                         "(per-frame features concatenated, a horizon from a_{t-1}, 512 points, point normalisation); "
-                         "its weights do not fit the current model. Retrain it with train/run.py.")
-    identity = {"point_norm.low": -torch.ones(3), "point_norm.high": torch.ones(3)}
-    return {**ck, "format": 2, "model": {**ck["model"], **identity}, "ema": {**ck["ema"], "model": {**ck["ema"]["model"], **identity}}}
-
-
-def _format2_to_3(ck: dict[str, Any]) -> dict[str, Any]:
-    """Format 2's teacher "ema" was the evaluation EMA ("eval-ema" now), and the policy's name chose its condition
-    (stamp the memory, the baselines the concatenated tokens): both written out, the weights unchanged, exact."""
-    config = dict(ck["policy_config"])
-    if config.get("teacher") == "ema":
-        config["teacher"] = "eval-ema"
-    config.setdefault("condition", "memory" if config.get("policy") == "stamp" else "concat")
-    return {**ck, "format": 3, "policy_config": PolicyConfig.from_dict(config).to_dict()}  # new fields at their defaults
-
-
-def policy_from_checkpoint(path: str | os.PathLike, use_ema: bool = True) -> tuple[Policy, dict[str, Any]]:
-    ck = load_checkpoint(path)
-    cfg = PolicyConfig.from_dict(ck["policy_config"])
-    policy = make_policy(cfg)
-    policy.load_state_dict(ck["ema"]["model"] if use_ema else ck["model"])
-    return policy.eval(), ck

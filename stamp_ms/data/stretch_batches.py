@@ -28,7 +28,10 @@ from stamp_ms.errors import StampError
 
 
 class StretchDataset(WindowDataset):
-    def __init__(self, path: str | os.PathLike, cfg: WindowConfig = WindowConfig(), split: str | None = "train", stretch: int = 16) -> None:
+    """The windows of a split as stretches of `stretch` consecutive windows of one episode (no default: the trainer's
+    `TrainConfig.stretch` is the one default)."""
+
+    def __init__(self, path: str | os.PathLike, cfg: WindowConfig, split: str | None, stretch: int) -> None:
         super().__init__(path, cfg, split)
         if stretch < 1:
             raise ValueError(f"stretch must be >= 1, got {stretch}")

@@ -1,6 +1,6 @@
-"""Running a trained policy in environments: per-env histories, the episode runner, rollout videos."""
+"""A trained policy facing environments, without any simulator: per-env histories and chunks (the agent), and
+rollout videos. The episode runner that drives simulators sits above, in `train.rollout`."""
 
 from stamp_ms.rollout.agent import PolicyAgent
-from stamp_ms.rollout.runner import EpisodeResult, EvalResult, EvaluationAborted, run_episodes, threads_beside
 
-__all__ = ["EpisodeResult", "EvalResult", "EvaluationAborted", "PolicyAgent", "run_episodes", "threads_beside"]
+__all__ = ["PolicyAgent"]

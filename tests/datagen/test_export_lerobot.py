@@ -119,7 +119,7 @@ def check_export(src, out, fps: int) -> list[dict]:
 
     everything = {c: [] for c in features}
     files = {}
-    for ep, (demo, row) in enumerate(zip(demos, rows)):
+    for ep, (demo, row) in enumerate(zip(demos, rows, strict=True)):
         path = out / meta["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
         files.setdefault(path, pq.read_table(path))
         table = files[path]

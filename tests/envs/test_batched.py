@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from envs import make_env, suite_class
-from envs.batched import EpisodeStart, WorkerLost, WorkerPoolEnv, make_batched_env
-from envs.vector_env import RolloutSpec
-from stamp_ms.errors import StampError
+from envs.batched import EpisodeStart, WorkerLost
+from envs.worker_pool import WorkerPoolEnv
+from envs.env_spec import RolloutSpec
 
 SPEC = RolloutSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=4)
 
@@ -64,10 +64,3 @@ def test_a_killed_worker_is_reported_and_replaced(pool):
     assert pool.restarts == 1 and set(pool.worker_pids()).isdisjoint(old)
     obs = pool.reset([0, 1], [EpisodeStart(0, 1), EpisodeStart(1, 2)])
     assert obs["point_cloud"].shape[0] == 2 and pool.step(torch.zeros(2, 4)).obs["agent_pos"].shape[0] == 2
-
-
-def test_gpu_simulation_is_refused_for_suites_without_one():
-    with pytest.raises(StampError, match="--sim gpu runs ManiSkill"):
-        make_batched_env(SPEC, 2, sim="gpu")
-    with pytest.raises(StampError, match="--sim must be"):
-        make_batched_env(SPEC, 2, sim="cluster")

@@ -10,7 +10,7 @@ import torch
 
 from stamp_ms.errors import StampError
 from tests.conftest import REPO
-from train.trainer import load_checkpoint
+from stamp_ms.checkpoint import load_checkpoint
 
 
 class _Payload:
@@ -64,7 +64,7 @@ def format1_checkpoint(path, policy: str):
 
 
 def test_a_format1_stamp_checkpoint_migrates_exactly(tmp_path):
-    from train.trainer import CKPT_FORMAT, policy_from_checkpoint
+    from stamp_ms.checkpoint import CKPT_FORMAT, policy_from_checkpoint
 
     weights = format1_checkpoint(tmp_path / "old.pt", "stamp")
     policy, ck = policy_from_checkpoint(tmp_path / "old.pt")
@@ -90,7 +90,7 @@ def test_a_format2_checkpoint_migrates_exactly(tmp_path, policy):
     """Issue #23: format 2's teacher "ema" was the evaluation EMA and the policy's name chose its condition; format 3
     writes both out, and the weights load unchanged into the same network."""
     from stamp_ms.models import make_config, make_policy
-    from train.trainer import policy_from_checkpoint
+    from stamp_ms.checkpoint import policy_from_checkpoint
 
     cfg = make_config(policy, "tiny", num_points=32)
     weights = make_policy(cfg).state_dict()

@@ -14,11 +14,13 @@ import pytest
 import torch
 
 from stamp_ms.models import make_config
-from envs.batched import WorkerPoolEnv
-from stamp_ms.rollout import EvaluationAborted, PolicyAgent, run_episodes
+from envs.worker_pool import WorkerPoolEnv
+from train.rollout.runner import EvaluationAborted, run_episodes
+from stamp_ms.rollout import PolicyAgent
 from tests.conftest import REPO, ctrl_c, worker_processes
-from train.evaluation import RolloutEvaluator, eval_seeds, rollout_spec
-from train.trainer import TrainConfig, Trainer, load_checkpoint, policy_from_checkpoint
+from train.rollout.evaluation import RolloutEvaluator, eval_seeds, rollout_spec
+from train.trainer import TrainConfig, Trainer
+from stamp_ms.checkpoint import load_checkpoint, policy_from_checkpoint
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
@@ -69,7 +71,7 @@ def test_one_seed_gives_the_same_episodes_for_one_and_two_envs(checkpoint):
     a, b = runs[1].episodes, runs[2].episodes
     assert [(e.seed, e.success, e.length, e.success_step) for e in a] == [(e.seed, e.success, e.length, e.success_step) for e in b]
     assert all(e.length == 20 for e in a)
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         # the policy's batch differs (1 vs 2 rows), which changes matmul rounding only
         assert np.abs(np.stack(x.actions) - np.stack(y.actions)).max() < 1e-4
         assert abs(x.episode_return - y.episode_return) < 1e-3 * max(1.0, abs(x.episode_return))
@@ -150,7 +152,7 @@ def test_a_worker_killed_mid_evaluation_is_restarted_and_its_episode_rerun(check
     assert killed.restarts == 2 and clean.restarts == 0 and killed.summary()["worker_restarts"] == 2
     assert [e.index for e in killed.episodes] == [0, 1, 2] and all(e.length == 6 for e in killed.episodes)
     assert max(e.attempts for e in killed.episodes) >= 2
-    for a, b in zip(clean.episodes, killed.episodes):  # a rerun episode is the same episode
+    for a, b in zip(clean.episodes, killed.episodes, strict=True):  # a rerun episode is the same episode
         assert (a.seed, a.success, a.length) == (b.seed, b.success, b.length)
         assert np.abs(np.stack(a.actions) - np.stack(b.actions)).max() < 1e-5
 

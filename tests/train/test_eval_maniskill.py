@@ -9,8 +9,8 @@ import pytest
 
 from tests.conftest import REPO
 from tests.train.conftest import tiny_checkpoint
-from train.evaluation import RolloutEvaluator, rollout_spec
-from train.trainer import policy_from_checkpoint
+from train.rollout.evaluation import RolloutEvaluator, rollout_spec
+from stamp_ms.checkpoint import policy_from_checkpoint
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
@@ -50,7 +50,8 @@ def test_one_seed_gives_the_same_maniskill_episodes_for_one_and_two_workers(mani
     for n in (1, 2):
         with RolloutEvaluator(rollout_spec(ck, max_steps=3), num_envs=n) as ev:
             runs[n] = ev.run(policy, 2, seed=1, keep_actions=True, progress=False)
-    for a, b in zip(runs[1].episodes, runs[2].episodes):
+    assert [e.index for e in runs[1].episodes] == [e.index for e in runs[2].episodes] == [0, 1]  # none lost
+    for a, b in zip(runs[1].episodes, runs[2].episodes, strict=True):
         assert (a.seed, a.length, a.success) == (b.seed, b.length, b.success) and a.length == 3
         assert np.abs(np.stack(a.actions) - np.stack(b.actions)).max() < 1e-4
         assert abs(a.episode_return - b.episode_return) < 1e-4
@@ -58,8 +59,8 @@ def test_one_seed_gives_the_same_maniskill_episodes_for_one_and_two_workers(mani
 
 def test_the_default_maniskill_episode_length_follows_the_demos():
     from envs.registry import suite_class
-    from envs.vector_env import RolloutSpec
-    from train.evaluation import default_max_steps
+    from envs.env_spec import RolloutSpec
+    from train.rollout.evaluation import default_max_steps
 
     spec = RolloutSpec("maniskill", "PickCube-v1", suite_class("maniskill").default_obs_config(), max_steps=400)
     dataset = {"env_args": {"max_episode_steps": 50}, "num_demos": 10, "total_steps": 700}

@@ -24,7 +24,8 @@ from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.models import make_config
 from tests.conftest import REPO, run_cli
 from tests.datagen.test_faults_data import assert_clear, corrupt_chunk, damaged_copy, drop_array
-from train.trainer import TrainConfig, Trainer, load_checkpoint
+from train.trainer import TrainConfig, Trainer
+from stamp_ms.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 

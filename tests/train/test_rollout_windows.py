@@ -17,7 +17,7 @@ import torch
 from stamp_ms.data import WindowDataset
 from stamp_ms.rollout.agent import PolicyAgent, chunk_noise
 from tests.train.conftest import tiny_checkpoint
-from train.trainer import policy_from_checkpoint
+from stamp_ms.checkpoint import policy_from_checkpoint
 
 NOISE_KEY = 7
 

@@ -15,7 +15,8 @@ from stamp_ms.data.stretch_batches import StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
 from stamp_ms.models import make_config, make_policy
 from tests.conftest import REPO
-from train.trainer import TrainConfig, Trainer, held_out_action_error, policy_from_checkpoint
+from train.trainer import TrainConfig, Trainer, held_out_action_error
+from stamp_ms.checkpoint import policy_from_checkpoint
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
@@ -93,7 +94,7 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
     resumed.load(tmp_path / "half" / "latest.pt")
     assert resumed.state.step == 6
     resumed.train(progress=False)
-    for (n, a), b in zip(full.policy.state_dict().items(), resumed.policy.state_dict().values()):
+    for (n, a), b in zip(full.policy.state_dict().items(), resumed.policy.state_dict().values(), strict=True):
         assert torch.equal(a, b), n
     losses = lambda p: [json.loads(x)["train/loss"] for x in open(p / "metrics.jsonl") if "train/loss" in x]
     assert losses(tmp_path / "full")[6:] == losses(tmp_path / "half")[6:12]
@@ -111,7 +112,8 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
 
 
 def test_ddp_with_two_gloo_processes_matches_one_process(small_dataset, tmp_path):
-    args = ["--data", str(small_dataset), "--preset", "tiny", "--steps", "4", "--batch-size", "32", "--eval-every", "0", "--lr", "1e-3"]
+    args = ["--data", str(small_dataset), "--preset", "tiny", "--steps", "4", "--batch-size", "32", "--eval-every", "0", "--lr", "1e-3",
+            "--final-episodes", "0"]  # only the weights are compared
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     single = subprocess.run([sys.executable, "train/run.py", *args, "--out", str(tmp_path / "one")], cwd=REPO,
                             capture_output=True, text=True, env=env, timeout=600)
@@ -202,7 +204,7 @@ def test_stamp_with_every_part_off_trains_flowpolicy_exactly(small_dataset, tmp_
     assert {**fp.pcfg.to_dict(), "policy": "stamp"} == sp.pcfg.to_dict()
     for tr in (fp, sp):
         tr.train(progress=False)
-    for (name, a), b in zip(fp.policy.state_dict().items(), sp.policy.state_dict().values()):
+    for (name, a), b in zip(fp.policy.state_dict().items(), sp.policy.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
     losses = lambda p: [json.loads(x)["train/loss"] for x in open(p / "metrics.jsonl") if "train/loss" in x]
     assert losses(tmp_path / "fp") == losses(tmp_path / "sp")
@@ -225,7 +227,7 @@ def test_the_teacher_ema_is_its_own_and_resumes_exactly(small_dataset, tmp_path)
     resumed = trainer(small_dataset, tmp_path / "half", steps=6, model=model)
     resumed.load(tmp_path / "half" / "latest.pt")
     resumed.train(progress=False)
-    for (n, a), b in zip(full.teacher_ema.model.state_dict().items(), resumed.teacher_ema.model.state_dict().values()):
+    for (n, a), b in zip(full.teacher_ema.model.state_dict().items(), resumed.teacher_ema.model.state_dict().values(), strict=True):
         assert torch.equal(a, b), n
-    for (n, a), b in zip(full.policy.state_dict().items(), resumed.policy.state_dict().values()):
+    for (n, a), b in zip(full.policy.state_dict().items(), resumed.policy.state_dict().values(), strict=True):
         assert torch.equal(a, b), n

@@ -96,7 +96,7 @@ def test_stretches_hold_exactly_the_windows(dataset_path, horizon_past):
     from stamp_ms.data.stretch_batches import StretchDataset
 
     cfg = WindowConfig(obs_horizon=3, past_actions=2, action_horizon=4, horizon_past=horizon_past)
-    windows, stretches = WindowDataset(dataset_path, cfg), StretchDataset(dataset_path, cfg, stretch=5)
+    windows, stretches = WindowDataset(dataset_path, cfg), StretchDataset(dataset_path, cfg, "train", stretch=5)
     covered = sorted((d, t0 + j) for d, t0, L in stretches.stretches for j in range(L))
     assert covered == sorted(windows.index), "an epoch of stretches must hold every window exactly once"
     assert stretches.num_windows == len(windows)

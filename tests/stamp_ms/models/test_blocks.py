@@ -51,7 +51,7 @@ def test_pyramid_lengths_and_readout_order(variant):
     assert [b.shape[1] for b in banks] == [7, 5, 3, 1]
     reads = MemoryPyramid.readout(banks)
     assert len(reads) == 4 and torch.equal(reads[0], hist[:, -1])  # r^(0) is o_{t-1}
-    assert all(torch.equal(r, b[:, -1]) for r, b in zip(reads, banks))
+    assert all(torch.equal(r, b[:, -1]) for r, b in zip(reads, banks, strict=True))
     # element i of level l+1 depends only on elements i..i+2 of level l
     hist2 = hist.clone()
     hist2[:, 0] += torch.randn_like(hist2[:, 0])  # not a constant: LayerNorm would remove that

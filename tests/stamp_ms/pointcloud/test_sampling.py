@@ -33,8 +33,8 @@ def test_fps_carries_colours():
     pts = rng.uniform(0, 1, (1000, 3))
     rgb = rng.integers(0, 256, (1000, 3)).astype(np.uint8)
     s = farthest_point_sample(pts, 64, rgb)
-    lookup = {tuple(np.round(p, 5)): tuple(c) for p, c in zip(pts.astype(np.float32), rgb)}
-    assert all(lookup[tuple(np.round(p, 5))] == tuple(c) for p, c in zip(s.points, s.rgb))
+    lookup = {tuple(np.round(p, 5)): tuple(c) for p, c in zip(pts.astype(np.float32), rgb, strict=True)}
+    assert all(lookup[tuple(np.round(p, 5))] == tuple(c) for p, c in zip(s.points, s.rgb, strict=True))
 
 
 def test_padding_by_repetition_is_recorded():

@@ -83,7 +83,7 @@ def test_a_reset_restarts_only_that_envs_history(name, streaming):
             both.start(1, 21)
         ids = [1] if k in (9, 10) else [0, 1]
         got = both.act(o, ids)
-        for e, g in zip(ids, got):
+        for e, g in zip(ids, got, strict=True):
             single = alone[0] if e == 0 else alone[1 if k < 6 else 2]
             want = single.act({key: v[e: e + 1] for key, v in o.items()}, [0])[0]
             worst = max(worst, float(np.abs(g - want).max()))

@@ -4,7 +4,7 @@ import os
 
 import torch
 
-from stamp_ms.rollout.runner import threads_beside
+from train.rollout.thread_placement import threads_beside
 
 
 def test_the_policy_leaves_the_workers_their_cores_and_gets_its_threads_back():

@@ -1,11 +1,10 @@
-"""One environment as a gymnasium env, and many of them in worker processes.
+"""E environments in E worker processes: the `BatchedEnv` of MetaWorld, Adroit and ManiSkill on `physx_cpu`.
 
-`RolloutSpec` says which environment a policy was trained for (read from a
-checkpoint's dataset metadata); `make_vector_env` starts `num_envs` copies in
-spawned worker processes (gymnasium's `AsyncVectorEnv`), each building its own
-simulator and renderer. Autoreset is off: the evaluation (through
-`envs.batched.WorkerPoolEnv`) resets each environment itself with the seed of
-the episode it hands it, so which worker runs an episode never changes the episode.
+`make_vector_env` starts `num_envs` copies of one `PointCloudGymEnv` (a `PointCloudEnv` as a gymnasium env) in
+spawned worker processes (gymnasium's `AsyncVectorEnv`), each building its own simulator and renderer.
+`WorkerPoolEnv` speaks the batched protocol over them: numpy at the pipes, torch outside. Autoreset is off: the
+pool resets each environment itself with the seed of the episode it hands it, so which worker runs an episode
+never changes the episode. A lost worker raises `WorkerLost`; `restart()` replaces the whole pool.
 """
 
 from __future__ import annotations
@@ -13,44 +12,19 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-from dataclasses import asdict, dataclass, field
-from typing import Any, Iterator
+import multiprocessing as mp
+from typing import Any, Iterator, Sequence
 
 import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
-from envs.base import ObsConfig
-from envs.registry import make_env, suite_class
+from envs.batched import BatchedEnv, BatchStep, EpisodeStart, WorkerLost
+from envs.env_spec import RolloutSpec
+from envs.registry import make_env
 from stamp_ms.errors import StampError
 from stamp_ms.worker_lifetime import children_ignore_interrupts
-
-
-@dataclass(frozen=True)
-class RolloutSpec:
-    suite: str
-    task: str
-    obs: ObsConfig
-    max_steps: int
-    env_options: dict[str, Any] = field(default_factory=dict)
-
-    @classmethod
-    def from_collect_config(cls, config: dict[str, Any], source: str = "the checkpoint") -> "RolloutSpec":
-        """From the collection config a dataset (and so every checkpoint trained on it) stores."""
-        try:
-            spec = cls(suite=config["suite"], task=config["task"], obs=ObsConfig(**config["obs"]), max_steps=int(config["max_steps"]),
-                       env_options=dict(config.get("env_options", {})))
-        except (KeyError, TypeError, ValueError) as e:
-            raise StampError(f"{source} does not say how its environment was built ({type(e).__name__}: {e}); "
-                             "was its dataset written by datagen/collect.py?") from e
-        try:
-            suite_class(spec.suite)
-        except StampError as e:
-            raise StampError(f"{source} was trained on suite {spec.suite!r}, which this install cannot run: {e}") from e
-        return spec
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class PointCloudGymEnv(gym.Env):
@@ -130,7 +104,7 @@ WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREAD
 def single_threaded_children() -> Iterator[None]:
     """Processes spawned inside start with one thread per math library; the parent's environment is restored after.
     E workers with pools of C threads on C cores fight each other and the policy: on 2 cores with 2 workers,
-    together with `stamp_ms.rollout.runner.threads_beside`, tiny STAMP's evaluation went from ~38 to ~50 env steps/s."""
+    together with `train.rollout.thread_placement.threads_beside`, tiny STAMP's evaluation went from ~38 to ~50 env steps/s."""
     saved = {k: os.environ.get(k) for k in WORKER_THREAD_VARS}
     os.environ.update({k: "1" for k in WORKER_THREAD_VARS})
     try:
@@ -173,3 +147,99 @@ def make_vector_env(spec: RolloutSpec, num_envs: int) -> AsyncVectorEnv:
     fns = [functools.partial(PointCloudGymEnv, spec) for _ in range(num_envs)]
     with single_threaded_children():
         return QuietWorkersVectorEnv(fns, shared_memory=True, context="spawn", autoreset_mode=AutoresetMode.DISABLED)
+
+
+# What a dead or hung worker looks like from the parent's side of AsyncVectorEnv's pipes.
+_LOST = (EOFError, ConnectionError, BrokenPipeError, mp.TimeoutError)
+
+
+class WorkerPoolEnv(BatchedEnv):
+    """E spawned worker processes, one `PointCloudGymEnv` each; numpy at the pipes, torch outside."""
+
+    def __init__(self, spec: RolloutSpec, num_envs: int, step_timeout_s: float = 300.0) -> None:
+        self.spec, self.num_envs, self.step_timeout_s = spec, num_envs, step_timeout_s
+        self.worker_processes = num_envs
+        self.device = torch.device("cpu")
+        self.description = f"{num_envs} worker process(es), one {spec.suite} simulator each"
+        self._vec = self._start()
+        space = self._vec.single_action_space
+        self.action_low, self.action_high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+        self._obs: dict[str, np.ndarray] | None = None
+        self._rgb: list[np.ndarray | None] = [None] * num_envs
+
+    def _start(self) -> AsyncVectorEnv:
+        return make_vector_env(self.spec, self.num_envs)
+
+    def _tensors(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        self._obs = obs
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in obs.items()}
+
+    def _keep_rgb(self, info: dict[str, Any]) -> None:
+        if "rgb" in info:
+            for e in np.flatnonzero(info.get("_rgb", np.ones(self.num_envs, bool))):
+                self._rgb[e] = info["rgb"][e]
+
+    def reset(self, env_ids: Sequence[int], starts: Sequence[EpisodeStart], record: Sequence[bool] | None = None) -> dict[str, torch.Tensor]:
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[list(env_ids)] = True
+        seeds: list[int | None] = [None] * self.num_envs
+        states: list[np.ndarray | None] = [None] * self.num_envs
+        flags = [False] * self.num_envs
+        for k, (e, s) in enumerate(zip(env_ids, starts)):
+            seeds[e], states[e], flags[e] = int(s.seed), s.state, bool(record[k]) if record is not None else False
+        try:
+            self._vec.set_attr("record_rgb", flags)
+            if any(s is not None for s in states):
+                self._vec.set_attr("start_state", states)
+            self._vec.reset_async(seed=seeds, options={"reset_mask": mask})
+            obs, info = self._vec.reset_wait(timeout=self.step_timeout_s)
+        except _LOST as e:
+            raise WorkerLost(f"a worker was lost while resetting ({type(e).__name__})") from e
+        self._keep_rgb(info)
+        return self._tensors(obs)
+
+    def step(self, actions: torch.Tensor) -> BatchStep:
+        try:
+            self._vec.step_async(actions.detach().cpu().numpy())
+            obs, reward, _terminated, truncated, info = self._vec.step_wait(timeout=self.step_timeout_s)
+        except _LOST as e:
+            raise WorkerLost(f"a worker was lost while stepping ({type(e).__name__}: {e or 'no answer'})") from e
+        self._keep_rgb(info)
+        return BatchStep(self._tensors(obs), torch.as_tensor(reward, dtype=torch.float32),
+                         torch.as_tensor(np.asarray(info["success"], dtype=bool)), torch.as_tensor(truncated, dtype=torch.bool))
+
+    def render_rgb(self, env_ids: Sequence[int]) -> list[np.ndarray]:
+        return [self._rgb[e] for e in env_ids]
+
+    def _discard(self) -> None:
+        """Stop every worker of a pool that lost one, asking them nothing: gymnasium's close first waits for the pending
+        step (EOFError from the dead worker, again at garbage collection), and a live worker whose pipe closes before
+        it is stopped prints its own traceback. Terminate, then close the pipes, then mark the pool closed."""
+        for proc in self._vec.processes:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in self._vec.processes:
+            proc.join(timeout=30)
+        for pipe in self._vec.parent_pipes:
+            if pipe is not None:
+                pipe.close()
+        self._vec.closed = True
+
+    def restart(self) -> None:
+        """Terminate every worker (the pipes of a pool with a dead member are not reusable) and start afresh."""
+        self._discard()
+        self.restarts += 1
+        self._vec = self._start()
+        self._rgb = [None] * self.num_envs
+
+    def worker_pids(self) -> list[int]:
+        return [p.pid for p in self._vec.processes]
+
+    def close(self) -> None:
+        if any(not p.is_alive() for p in self._vec.processes):  # a pool with a dead worker cannot close politely
+            self._discard()
+            return
+        try:
+            self._vec.close()
+        except _LOST:
+            self._discard()

@@ -24,12 +24,18 @@ import os
 from pathlib import Path
 from typing import Any, Sequence
 
-from envs.batched import make_batched_env
+import torch
+
+from envs.batched import BatchedEnv
+from envs.env_spec import RolloutSpec
 from envs.seeding import EVAL_STREAM, episode_seed
-from envs.vector_env import RolloutSpec
+from envs.worker_pool import WorkerPoolEnv
+from stamp_ms.errors import StampError
 from stamp_ms.models.policy import Policy
-from stamp_ms.rollout import EvalResult, PolicyAgent, run_episodes, threads_beside
+from stamp_ms.rollout import PolicyAgent
 from stamp_ms.rollout.video import compose_frame, write_video
+from train.rollout.runner import EvalResult, run_episodes
+from train.rollout.thread_placement import threads_beside
 
 RUN_TO_LIMIT_SUITES = ("maniskill",)  # episodes ignore success and run to their step limit
 
@@ -58,6 +64,22 @@ def runs_to_limit(spec: RolloutSpec) -> bool:
 
 def eval_seeds(seed: int, episodes: int) -> list[int]:
     return [episode_seed(seed, j, EVAL_STREAM) for j in range(episodes)]
+
+
+def make_batched_env(spec: RolloutSpec, num_envs: int, sim: str = "auto", device: str | torch.device = "cpu") -> BatchedEnv:
+    """`sim`: `workers` (one process per env), `gpu` (ManiSkill's GPU simulation) or `auto` (GPU for ManiSkill on CUDA)."""
+    cuda = torch.device(device).type == "cuda"
+    if sim not in ("auto", "workers", "gpu"):
+        raise StampError(f"--sim must be auto, workers or gpu, got {sim!r}")
+    if sim == "auto":
+        sim = "gpu" if spec.suite == "maniskill" and cuda else "workers"
+    if sim == "workers":
+        return WorkerPoolEnv(spec, num_envs)
+    if spec.suite != "maniskill":
+        raise StampError(f"--sim gpu runs ManiSkill's GPU simulation; suite {spec.suite!r} runs in worker processes (--sim workers)")
+    from envs.maniskill_batched import ManiSkillBatchedEnv  # imports ManiSkill: only when asked for
+
+    return ManiSkillBatchedEnv(spec, num_envs, device=device)
 
 
 class RolloutEvaluator:

@@ -1,0 +1,52 @@
+"""The import graph has floors and no circles: a module imports only from its own floor or those below it, and no
+chain of imports (lazy ones inside functions included) leads back to where it started. Read from the source, so a
+new import that breaks the order fails here."""
+
+import ast
+from collections import defaultdict
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+# floor of each top-level package: the library needs no simulator, the adapters need the library, the programs both
+FLOORS = {"stamp_ms": 0, "envs": 1, "datagen": 2, "train": 2, "bench": 3, "scripts": 3}
+
+
+def module_imports() -> dict[str, set[str]]:
+    """Every module of the floors' packages and the modules of those packages it imports (anywhere in its body)."""
+    files = {".".join(f.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__"): f
+             for pkg in FLOORS for f in (REPO / pkg).rglob("*.py")}
+    graph: dict[str, set[str]] = defaultdict(set)
+    for mod, f in files.items():
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]  # a name may be a submodule
+            else:
+                continue
+            graph[mod] |= {n for n in names if n in files and n != mod}
+    return graph
+
+
+def test_no_import_runs_back_up_a_floor():
+    floor = lambda mod: FLOORS[mod.split(".")[0]]
+    up = sorted(f"{m} -> {n}" for m, ns in module_imports().items() for n in ns
+                if floor(n) > floor(m) or (floor(n) == floor(m) and n.split(".")[0] != m.split(".")[0]))
+    assert not up, "imports that run up (or sideways) a floor:\n  " + "\n  ".join(up)
+
+
+def test_the_import_graph_has_no_circle():
+    graph = module_imports()
+    done: set[str] = set()
+
+    def walk(node: str, path: list[str]) -> None:  # depth-first; a node met again on the current path closes a circle
+        if node in path:
+            raise AssertionError("import circle: " + " -> ".join(path[path.index(node):] + [node]))
+        if node in done:
+            return
+        for nxt in sorted(graph.get(node, ())):
+            walk(nxt, path + [node])
+        done.add(node)
+
+    for mod in sorted(graph):
+        walk(mod, [])
