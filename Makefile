@@ -35,7 +35,7 @@ test-fast: setup
 DEMO := runs/demo
 demo: setup
 	$(PY) datagen/collect.py --suite metaworld --task button-press --episodes 10 --workers 2 --out $(DEMO)/button-press.h5
-	$(PY) datagen/inspect.py $(DEMO)/button-press.h5 --render $(DEMO)/button-press.png
+	$(PY) datagen/inspect_dataset.py $(DEMO)/button-press.h5 --render $(DEMO)/button-press.png
 	$(PY) train/run.py --data $(DEMO)/button-press.h5 --policy stamp --preset tiny --steps 500 --batch-size 64 --stretch 16 \
 	    --lr 2e-3 --warmup-steps 50 --cfm-delta-t 0.1 --eval-every 6 --rollout-episodes 10 --rollout-envs 2 \
 	    --final-episodes 0 --out $(DEMO)/stamp $(if $(wildcard $(DEMO)/stamp/latest.pt),--resume)
@@ -44,7 +44,7 @@ demo: setup
 	@echo "report: $(DEMO)/eval.json, $(DEMO)/stamp/learning_curve.png, $(DEMO)/stamp/results.json, $(DEMO)/videos/"
 
 bench: setup
-	$(PY) bench/datagen.py --json runs/bench/datagen.json
+	$(PY) bench/collect_speed.py --json runs/bench/datagen.json
 
 clean-demo:
 	rm -rf runs/demo

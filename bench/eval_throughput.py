@@ -14,13 +14,9 @@ MetaWorld with 2 workers.
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
-
-if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    sys.path.pop(0)  # keep bench/ from shadowing installed packages
-
-import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -28,12 +24,12 @@ from pathlib import Path
 from datagen.collection import CollectConfig, collect
 from envs import suite_class
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.checkpoint import checkpoint_dataset
 from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.data import read_info
 from stamp_ms.models import POLICIES, make_config
 from train.rollout.evaluation import RolloutEvaluator, rollout_spec
 from train.trainer import TrainConfig, Trainer
-from stamp_ms.checkpoint import checkpoint_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -25,9 +25,9 @@ import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
 from envs.batched import BatchedEnv, EpisodeStart
-from envs.worker_pool import WorkerPoolEnv
-from envs.registry import suite_class
 from envs.env_spec import RolloutSpec
+from envs.registry import suite_class
+from envs.worker_pool import WorkerPoolEnv
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import output_file, positive_int, run_main
 from stamp_ms.models import make_config, make_policy

@@ -12,7 +12,7 @@ Converted demos have no simulator states (they cannot be replayed) and zero rewa
 --from maniskill: a trajectory as ManiSkill's RecordEpisode writes it, TRAJ.h5 (traj_K/actions, T+1
 traj_K/env_states) with TRAJ.json beside it. Each episode is reset to its seed, set to each stored env
 state and rendered by our adapter (observation options as datagen/collect.py's); actions and states are
-the trajectory's, so the demos replay (datagen/inspect.py --replay K).
+the trajectory's, so the demos replay (datagen/inspect_dataset.py --replay K).
 
 --to maniskill: one of our ManiSkill datasets as OUT.h5 + OUT.json in that layout (env states: our states
 plus final_state; each step's success, terminated and truncated from stepping ManiSkill from the stored
@@ -26,14 +26,6 @@ it). OUT must not exist. docs/interop.md shows how to read it.
 """
 
 from __future__ import annotations
-
-import os
-import sys
-
-# datagen/inspect.py is named like the standard library's `inspect`; a script here would put
-# this folder first on sys.path and shadow it. Drop that entry before anything imports `inspect`.
-if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    sys.path.pop(0)
 
 import argparse
 from pathlib import Path

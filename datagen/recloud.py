@@ -12,18 +12,11 @@ docs/dataset-format.md, "New clouds from stored states".
 
 from __future__ import annotations
 
-import os
-import sys
-
-# datagen/inspect.py is named like the standard library's `inspect`; a script here would put
-# this folder first on sys.path and shadow it. Drop that entry before anything imports `inspect`.
-if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    sys.path.pop(0)
-
 import argparse
 import hashlib
 import json
 import shlex
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path

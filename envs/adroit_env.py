@@ -26,8 +26,8 @@ import numpy as np
 
 from envs.adroit_expert import DapgPolicy, weights_file, weights_location
 from envs.base import ObsConfig, StepResult
-from envs.mujoco_env import MujocoPointCloudEnv
 from envs.mujoco_camera import MujocoDepthCamera
+from envs.mujoco_env import MujocoPointCloudEnv
 from envs.registry import register_suite
 from stamp_ms.errors import StampError
 

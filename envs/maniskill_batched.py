@@ -22,9 +22,9 @@ import torch
 from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
 from envs.batched import BatchedEnv, BatchStep, EpisodeStart
+from envs.env_spec import RolloutSpec
 from envs.maniskill_env import ManiSkillEnv, env_kwargs
 from envs.maniskill_wrapper import PointCloudWrapper
-from envs.env_spec import RolloutSpec
 from stamp_ms.errors import StampError
 from stamp_ms.pointcloud import CropBox
 

@@ -19,11 +19,10 @@ from importlib import metadata
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
-import torch
-
 import mani_skill
 import mani_skill.envs  # noqa: F401  (registers the task ids)
+import numpy as np
+import torch
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.logging_utils import logger as _maniskill_logger
 from mani_skill.utils.registration import REGISTERED_ENVS

@@ -22,8 +22,8 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.policies import ENV_POLICY_MAP
 
 from envs.base import ObsConfig, StepResult
-from envs.mujoco_env import MujocoPointCloudEnv
 from envs.mujoco_camera import MujocoDepthCamera
+from envs.mujoco_env import MujocoPointCloudEnv
 from envs.registry import register_suite
 
 # Upstream noise that says nothing about our data: MetaWorld's observation space has

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import os
 import multiprocessing as mp
+import os
 from typing import Any, Iterator, Sequence
 
 import gymnasium as gym

@@ -15,20 +15,15 @@ that dies is restarted and its episodes rerun from their seeds.
 
 from __future__ import annotations
 
-import os
+import argparse
 import sys
 
-if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    sys.path.pop(0)  # keep train/ from shadowing installed packages
-
-import argparse
-
 from stamp_ms.atomic_files import write_failure, write_json_atomic
+from stamp_ms.checkpoint import policy_from_checkpoint
 from stamp_ms.cli import input_file, output_dir, output_file, positive_int, require_device, run_main, seed
 from stamp_ms.errors import StampError
-from train.rollout.runner import EvaluationAborted
 from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit
-from stamp_ms.checkpoint import policy_from_checkpoint
+from train.rollout.runner import EvaluationAborted
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -18,21 +18,30 @@ evaluations) beside a large-sample number of the final EMA weights
 
 from __future__ import annotations
 
-import os
-import sys
-
-if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    sys.path.pop(0)  # keep train/ from shadowing installed packages
-
 import argparse
 import json
+import os
+import sys
 from dataclasses import fields
 from pathlib import Path
 from typing import Any, Callable
 
 from stamp_ms.atomic_files import write_failure, write_json_atomic
-from stamp_ms.cli import (Real, fraction, input_file, non_negative_float, non_negative_int, output_dir, positive_float, positive_int,
-                          probability, require_device, run_main, seed)
+from stamp_ms.checkpoint import checkpoint_dataset
+from stamp_ms.cli import (
+    Real,
+    fraction,
+    input_file,
+    non_negative_float,
+    non_negative_int,
+    output_dir,
+    positive_float,
+    positive_int,
+    probability,
+    require_device,
+    run_main,
+    seed,
+)
 from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
 from stamp_ms.models import POLICIES, UNET_PRESETS, Policy, PolicyConfig, make_config
@@ -40,7 +49,6 @@ from stamp_ms.models.config import CHOICES
 from stamp_ms.output_lock import exclusive_output
 from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec
 from train.trainer import TrainConfig, Trainer
-from stamp_ms.checkpoint import checkpoint_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:

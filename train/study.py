@@ -16,13 +16,8 @@ its log; the stages that do not need it go on. Study files and clusters: docs/st
 
 from __future__ import annotations
 
-import os
-import sys
-
-if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    sys.path.pop(0)  # keep train/ from shadowing installed packages
-
 import argparse
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -34,7 +29,7 @@ from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
 from stamp_ms.cli import input_dir, input_file, output_dir, positive_int, run_main
 from stamp_ms.errors import StampError
 from stamp_ms.output_lock import exclusive_output
-from train.study_plan import Stage, StudyConfig, load_study, plan_stages
+from train.study_plan import Stage, StudyConfig, check_task_names, load_study, plan_stages
 from train.study_report import write_report
 from train.study_stages import execute, keep_finished, state_on_disk
 
@@ -81,6 +76,7 @@ def main() -> int:
         raise StampError("--num-cpus and --dashboard apply to the local Ray; a cluster's are set by `ray start` "
                          "(its dashboard is on the head node, port 8265)")
     cfg = load_study(args.study)
+    check_task_names(cfg, args.study)
     plan_stages(cfg, "cpu")  # every stage's options through its program's parser, before Ray starts or a file is written
     args.out.mkdir(parents=True, exist_ok=True)
     with exclusive_output(args.out / "study", "a study driver"):

@@ -20,16 +20,18 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import difflib
 import importlib
 import io
 import json
 import shlex
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from envs.registry import SUITES
+import tomllib
+
+from envs.registry import SUITES, suite_class
 from stamp_ms.cli import paths_unchecked
 from stamp_ms.errors import StampError
 from stamp_ms.models.config import POLICIES
@@ -205,7 +207,28 @@ def parse_argv(kind: str, argv: list[str], where: str) -> argparse.Namespace:
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
         raise StampError(f"{where}: {STAGE_PROGRAMS[kind].replace('.', '/')}.py refuses these options: "
-                         f"{lines[-1] if lines else shlex.join(argv)}") from None
+                         f"{lines[-1] if lines else shlex.join(argv)}{_unknown_keys(parser, argv, kind)}") from None
+
+
+def _unknown_keys(parser: argparse.ArgumentParser, argv: list[str], kind: str) -> str:
+    """The study-file keys behind options the program does not know, each with the nearest key it does know."""
+    known = {o for a in parser._actions for o in a.option_strings if o.startswith("--")}
+    unknown = [a for a in argv if a.startswith("--") and a.split("=")[0] not in known]
+    hints = []
+    for opt in unknown:
+        near = difflib.get_close_matches(opt, sorted(known), n=1)
+        hints.append(f"[{kind}] {opt[2:]}" + (f" (did you mean {near[0][2:]}?)" if near else ""))
+    return f". Study-file keys to fix: {', '.join(hints)}" if hints else ""
+
+
+def check_task_names(cfg: StudyConfig, path: str | Path) -> None:
+    """Every task as collect would read it, so a misspelt task is refused before Ray starts, not a collect stage in."""
+    for group in cfg.groups:
+        for task in group.tasks:
+            try:
+                suite_class(group.suite).canonical_task(task)
+            except StampError as e:
+                raise StampError(f"{path}: [[groups]] {group.name!r}: {e}") from None
 
 
 def stage_settings(kind: str, args: argparse.Namespace) -> dict[str, Any]:

@@ -147,6 +147,10 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)
         self.state = TrainState()
         self.eval_hook = eval_hook or (lambda policy, epoch: held_out_action_error(policy, tcfg.data, pcfg, seed=tcfg.seed))
+        if eval_hook is None and self.rank == 0 and not len(WindowDataset(tcfg.data, stored.cfg, split="valid").demos):
+            print(f"note: {tcfg.data} holds no demos in mask/valid, so training measures no held-out action error"
+                  + ("" if rollout_hook else " and writes no best.pt") + "; collect with a --valid-fraction that holds one out "
+                  "(datagen/collect.py prints how many episodes that takes).", file=sys.stderr)
         self.rollout_hook = rollout_hook
         self.out = Path(tcfg.out)
         self._writer = None
@@ -367,7 +371,7 @@ class Trainer:
         return (f"training diverged at step {self.state.step + 1}: the loss is {loss:.4g}, the gradient norm {gnorm:.4g}: "
                 f"not finite. Training stopped before applying this update; {kept}. A run is deterministic, so resuming "
                 "diverges again: lower --lr or raise --warmup-steps and train into a new --out, and check the data "
-                f"(python datagen/inspect.py {self.tcfg.data}).")
+                f"(python datagen/inspect_dataset.py {self.tcfg.data}).")
 
     def model_loss(self, batch: dict[str, torch.Tensor], noise: FlowNoise) -> tuple[torch.Tensor, dict[str, Any]]:
         """The loss through `self.model`: the policy itself, or its DDP wrapper (Policy.forward is compute_loss)."""

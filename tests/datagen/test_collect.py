@@ -3,11 +3,9 @@ import h5py
 import numpy as np
 
 from datagen.collection import CollectConfig, PartsDir
-from stamp_ms.data import read_info
 from datagen.recloud import sha256_of as sha
+from stamp_ms.data import read_info
 from tests.conftest import kill_collection, run_cli
-
-
 
 
 def test_real_collection(reach_dataset):
@@ -30,6 +28,8 @@ def test_real_collection(reach_dataset):
         # the two demos are different variations
         assert not np.array_equal(f["data/demo_0/obs/full_state"][0], f["data/demo_1/obs/full_state"][0])
     assert not PartsDir(out).exists()
+    # 2 demos at the default --valid-fraction 0.1 hold none out: said, with how many episodes would (issue #26)
+    assert "--valid-fraction 0.1 of 2 demo(s) holds out none" in r.stderr and "at least 6 at this fraction" in r.stderr
 
 
 def test_second_run_does_nothing_and_changes_nothing(reach_dataset):

@@ -44,7 +44,7 @@ def test_expert_demos_are_stored(adroit_dataset):
 
 def test_replay_is_exact_and_render_draws(adroit_dataset, tmp_path):
     out, _ = adroit_dataset
-    r = run_cli("inspect", out, "--replay", "1", "--render", tmp_path / "c.png")
+    r = run_cli("inspect_dataset", out, "--replay", "1", "--render", tmp_path / "c.png")
     assert r.returncode == 0, r.stderr
     assert "[OK]" in r.stdout and "max state drift 0," in r.stdout and "max cloud drift 0 m" in r.stdout, r.stdout
     assert (tmp_path / "c.png").stat().st_size > 10_000

@@ -43,7 +43,7 @@ def test_motion_planned_demos_are_stored(maniskill_dataset):
 
 def test_replay_is_exact(maniskill_dataset):
     out, _ = maniskill_dataset
-    r = run_cli("inspect", out, "--replay", "1")
+    r = run_cli("inspect_dataset", out, "--replay", "1")
     assert r.returncode == 0, r.stderr
     assert "[OK]" in r.stdout and "max state drift 0," in r.stdout and "max cloud drift 0 m" in r.stdout, r.stdout
 

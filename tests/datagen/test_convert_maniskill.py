@@ -54,7 +54,7 @@ def test_motion_planned_trajectory_imports_and_replays(motion_planned, tmp_path)
         assert np.isfinite(clouds).all() and (np.ptp(clouds, axis=1).max(axis=-1) > 0.05).all()  # real clouds, not a repeated point
         assert bool(demo.attrs["success"]) and demo.attrs["expert"] == "maniskill-trajectory (motionplanning)"
         assert json.loads(demo.attrs["episode_record"])["episode_seed"] == 0
-    r = run_cli("inspect", out, "--replay", "0")
+    r = run_cli("inspect_dataset", out, "--replay", "0")
     assert r.returncode == 0 and "[OK]" in r.stdout, r.stdout + r.stderr
 
 

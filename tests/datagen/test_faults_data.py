@@ -54,8 +54,8 @@ def assert_clear(r, *words: str) -> None:
 def test_a_demo_without_actions_is_named_by_inspect_and_replay(tiny_dataset, tmp_path):
     bad = damaged_copy(tiny_dataset, tmp_path / "no_actions.h5")
     drop_array(bad, "data/demo_1/actions")
-    assert_clear(run_cli("inspect", bad), str(bad), "demo_1 has no actions", "Re-collect")
-    assert_clear(run_cli("inspect", bad, "--replay", "1"), "demo_1 has no actions")
+    assert_clear(run_cli("inspect_dataset", bad), str(bad), "demo_1 has no actions", "Re-collect")
+    assert_clear(run_cli("inspect_dataset", bad, "--replay", "1"), "demo_1 has no actions")
     with pytest.raises(DatasetError, match="demo_1 has no actions"):
         replay_demo(str(bad), 1)
     assert replay_demo(str(bad), 0).success_replayed  # the intact demo still replays
@@ -64,7 +64,7 @@ def test_a_demo_without_actions_is_named_by_inspect_and_replay(tiny_dataset, tmp
 def test_a_corrupt_chunk_is_named_by_inspect_and_replay(tiny_dataset, tmp_path):
     bad = damaged_copy(tiny_dataset, tmp_path / "corrupt.h5")
     corrupt_chunk(bad, "data/demo_0/obs/point_cloud")
-    assert_clear(run_cli("inspect", bad), str(bad), "demo_0/obs/point_cloud cannot be read", "corrupt", "Re-collect", "drop demo_0")
-    assert_clear(run_cli("inspect", bad, "--replay", "0"), "demo_0/obs/point_cloud cannot be read")
+    assert_clear(run_cli("inspect_dataset", bad), str(bad), "demo_0/obs/point_cloud cannot be read", "corrupt", "Re-collect", "drop demo_0")
+    assert_clear(run_cli("inspect_dataset", bad, "--replay", "0"), "demo_0/obs/point_cloud cannot be read")
     with pytest.raises(DatasetError, match="demo_0/obs/point_cloud cannot be read"):
         replay_demo(str(bad), 0)

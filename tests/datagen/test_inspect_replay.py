@@ -16,11 +16,11 @@ def test_replay_of_a_collected_demo_succeeds_exactly(reach_dataset):
 def test_inspect_cli_summary_render_and_replay(reach_dataset, tmp_path):
     out, _ = reach_dataset
     png = tmp_path / "c.png"
-    r = run_cli("inspect", out, "--render", png, "--replay", "0")
+    r = run_cli("inspect_dataset", out, "--render", png, "--replay", "0")
     assert r.returncode == 0, r.stderr
     assert "demo_0" in r.stdout and "obs/point_cloud" in r.stdout and "[OK]" in r.stdout
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
-    s = json.loads(run_cli("inspect", out, "--json").stdout)
+    s = json.loads(run_cli("inspect_dataset", out, "--json").stdout)
     assert s["episodes"] == 2 and s["arrays"]["obs/point_cloud"]["shape"] == [200, 1024, 3]
     assert all(d["success"] for d in s["demos"])
 
@@ -28,14 +28,14 @@ def test_inspect_cli_summary_render_and_replay(reach_dataset, tmp_path):
 def test_inspect_names_a_corrupt_file(tmp_path):
     bad = tmp_path / "bad.h5"
     bad.write_bytes(b"not hdf5 at all")
-    r = run_cli("inspect", bad)
+    r = run_cli("inspect_dataset", bad)
     assert r.returncode == 2 and "corrupt" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_a_reader_that_stops_early_ends_inspect_quietly(reach_dataset):
     """`inspect.py FILE | head`: the reader has gone before inspect writes (here `true`, at once)."""
     out, _ = reach_dataset
-    r = subprocess.run(["bash", "-c", f"{sys.executable} datagen/inspect.py {out} | true; echo ${{PIPESTATUS[0]}} >&2"], cwd=REPO,
+    r = subprocess.run(["bash", "-c", f"{sys.executable} datagen/inspect_dataset.py {out} | true; echo ${{PIPESTATUS[0]}} >&2"], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert "Traceback" not in r.stderr and "BrokenPipeError" not in r.stderr, r.stderr
     assert r.stderr.split()[-1] == "141"  # as a C tool killed by SIGPIPE: `set -o pipefail` sees it

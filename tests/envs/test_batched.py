@@ -10,8 +10,8 @@ import torch
 
 from envs import make_env, suite_class
 from envs.batched import EpisodeStart, WorkerLost
-from envs.worker_pool import WorkerPoolEnv
 from envs.env_spec import RolloutSpec
+from envs.worker_pool import WorkerPoolEnv
 
 SPEC = RolloutSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=4)
 

@@ -14,9 +14,9 @@ import torch
 
 from envs import make_env, suite_class
 from envs.batched import EpisodeStart
+from envs.env_spec import RolloutSpec
 from envs.maniskill_batched import ManiSkillBatchedEnv
 from envs.maniskill_wrapper import PointCloudWrapper
-from envs.env_spec import RolloutSpec
 from stamp_ms.errors import StampError
 from tests.conftest import REPO
 

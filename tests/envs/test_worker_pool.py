@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from envs import make_env, suite_class
-from envs.worker_pool import WORKER_THREAD_VARS, PointCloudGymEnv, make_vector_env, single_threaded_children
 from envs.env_spec import RolloutSpec
+from envs.worker_pool import WORKER_THREAD_VARS, PointCloudGymEnv, make_vector_env, single_threaded_children
 from stamp_ms.errors import StampError
 
 SPEC = RolloutSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=5)

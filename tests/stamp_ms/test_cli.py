@@ -16,8 +16,8 @@ import pytest
 from stamp_ms.cli import ExistingPath, Integer, OutputPath, Real, sample_file, sample_folder
 from tests.conftest import REPO
 
-COMMANDS = ["datagen/collect.py", "datagen/inspect.py", "datagen/convert.py", "datagen/recloud.py", "train/run.py",
-            "train/eval.py", "train/study.py", "bench/datagen.py", "bench/eval_throughput.py", "bench/fps.py",
+COMMANDS = ["datagen/collect.py", "datagen/inspect_dataset.py", "datagen/convert.py", "datagen/recloud.py", "train/run.py",
+            "train/eval.py", "train/study.py", "bench/collect_speed.py", "bench/eval_throughput.py", "bench/fps.py",
             "bench/latency.py", "bench/maniskill.py", "bench/train_throughput.py"]
 CHECKED = (Integer, Real, ExistingPath, OutputPath)
 UNCHECKED = (int, float, Path, str)  # free text (task names, devices) has type None and is checked where it is used

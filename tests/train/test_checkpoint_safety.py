@@ -8,9 +8,9 @@ import sys
 import pytest
 import torch
 
+from stamp_ms.checkpoint import load_checkpoint
 from stamp_ms.errors import StampError
 from tests.conftest import REPO
-from stamp_ms.checkpoint import load_checkpoint
 
 
 class _Payload:
@@ -89,8 +89,8 @@ def test_a_format1_baseline_checkpoint_is_refused_with_what_to_do(tmp_path):
 def test_a_format2_checkpoint_migrates_exactly(tmp_path, policy):
     """Issue #23: format 2's teacher "ema" was the evaluation EMA and the policy's name chose its condition; format 3
     writes both out, and the weights load unchanged into the same network."""
-    from stamp_ms.models import make_config, make_policy
     from stamp_ms.checkpoint import policy_from_checkpoint
+    from stamp_ms.models import make_config, make_policy
 
     cfg = make_config(policy, "tiny", num_points=32)
     weights = make_policy(cfg).state_dict()

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import torch
 
-from stamp_ms.models import make_config
 from envs.worker_pool import WorkerPoolEnv
-from train.rollout.runner import EvaluationAborted, run_episodes
+from stamp_ms.checkpoint import load_checkpoint, policy_from_checkpoint
+from stamp_ms.models import make_config
 from stamp_ms.rollout import PolicyAgent
 from tests.conftest import REPO, ctrl_c, worker_processes
 from train.rollout.evaluation import RolloutEvaluator, eval_seeds, rollout_spec
+from train.rollout.runner import EvaluationAborted, run_episodes
 from train.trainer import TrainConfig, Trainer
-from stamp_ms.checkpoint import load_checkpoint, policy_from_checkpoint
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
@@ -170,3 +170,24 @@ def test_a_worker_that_keeps_dying_stops_the_evaluation_keeping_finished_episode
     partial = err.value.partial
     assert [e.index for e in partial.episodes] == [0] and partial.episodes[0].length == 4
     assert partial.summary()["episodes"] == 1
+
+
+def test_odd_paths_and_a_deleted_dataset(small_dataset, tmp_path):
+    """Issue #26: spaces and non-ASCII characters in every path (inspect, convert, train, eval), and an evaluation
+    after the training file is gone: the checkpoint says how to build the environment, the file is not needed."""
+    from tests.conftest import run_cli
+
+    data = tmp_path / "dir with spaces" / "ünïcødé 数据.h5"
+    data.parent.mkdir()
+    data.write_bytes(small_dataset.read_bytes())
+    r = run_cli("inspect_dataset", data, "--render", tmp_path / "dir with spaces" / "wolke ☁.png")
+    assert r.returncode == 0 and "ünïcødé 数据.h5" in r.stdout and (tmp_path / "dir with spaces" / "wolke ☁.png").exists(), r.stderr
+    r = run_cli("convert", "--to", "lerobot", data, "--out", tmp_path / "lé robot 输出")
+    assert r.returncode == 0 and (tmp_path / "lé robot 输出" / "meta" / "info.json").exists(), r.stderr
+    run = tmp_path / "rün dir" / "训练 1"
+    Trainer(TrainConfig(data=str(data), out=str(run), steps=2, batch_size=16, eval_every=0), make_config("stamp", "tiny")).train(progress=False)
+    data.unlink()
+    report = run / "évál 报告.json"
+    r = run_eval("--ckpt", run / "latest.pt", "--episodes", 1, "--num-envs", 1, "--max-steps", 5, "--json", report)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert json.loads(report.read_text(encoding="utf-8"))["episodes"] == 1

@@ -7,10 +7,10 @@ import sys
 import numpy as np
 import pytest
 
+from stamp_ms.checkpoint import policy_from_checkpoint
 from tests.conftest import REPO
 from tests.train.conftest import tiny_checkpoint
 from train.rollout.evaluation import RolloutEvaluator, rollout_spec
-from stamp_ms.checkpoint import policy_from_checkpoint
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
@@ -58,8 +58,8 @@ def test_one_seed_gives_the_same_maniskill_episodes_for_one_and_two_workers(mani
 
 
 def test_the_default_maniskill_episode_length_follows_the_demos():
-    from envs.registry import suite_class
     from envs.env_spec import RolloutSpec
+    from envs.registry import suite_class
     from train.rollout.evaluation import default_max_steps
 
     spec = RolloutSpec("maniskill", "PickCube-v1", suite_class("maniskill").default_obs_config(), max_steps=400)

@@ -18,6 +18,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import train.run as train_run
+from stamp_ms.checkpoint import load_checkpoint
 from stamp_ms.cli import run_main
 from stamp_ms.data import WindowConfig, WindowDataset
 from stamp_ms.errors import DatasetError, StampError
@@ -25,7 +26,6 @@ from stamp_ms.models import make_config
 from tests.conftest import REPO, run_cli
 from tests.datagen.test_faults_data import assert_clear, corrupt_chunk, damaged_copy, drop_array
 from train.trainer import TrainConfig, Trainer
-from stamp_ms.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import torch
 
+from stamp_ms.checkpoint import policy_from_checkpoint
 from stamp_ms.data import WindowDataset
 from stamp_ms.rollout.agent import PolicyAgent, chunk_noise
 from tests.train.conftest import tiny_checkpoint
-from stamp_ms.checkpoint import policy_from_checkpoint
 
 NOISE_KEY = 7
 

@@ -25,9 +25,11 @@ SMOKE = Path(REPO) / "studies" / "cpu-smoke.toml"
 
 
 def smoke_with_missing_task(tmp_path: Path) -> Path:
-    """cpu-smoke plus a group whose only task does not exist, so that one collect stage fails."""
+    """cpu-smoke plus an Adroit group whose expert weights are missing, so that one collect stage fails (a misspelt
+    task is refused before the study starts: test_a_misspelt_task_or_key_is_refused_before_anything_runs)."""
     path = tmp_path / "smoke.toml"
-    path.write_text(SMOKE.read_text() + '\n[[groups]]\nname = "Broken"\nsuite = "metaworld"\ntasks = ["no-such-task"]\n')
+    path.write_text(SMOKE.read_text() + '\n[[groups]]\nname = "Broken"\nsuite = "adroit"\ntasks = ["door"]\n'
+                    '\n[collect.adroit]\nexpert-weights = "/no/such/weights.npz"\n')
     return path
 
 
@@ -119,6 +121,20 @@ def fake_finished_training(out: Path, stage, collect_finished: str = "t0") -> No
     write_json_atomic(record_path(stage.id, out), {"settings": stage.settings, "inputs": {stage.needs[0]: collect_finished}})
 
 
+def test_a_misspelt_task_or_key_is_refused_before_anything_runs(tmp_path):
+    """Issue #26: a task no suite has, or a [train] key run.py does not know, is refused with the key to fix and the
+    nearest right one, before Ray starts or a folder is made."""
+    typo = tmp_path / "typo.toml"
+    typo.write_text(SMOKE.read_text() + '\n[[groups]]\nname = "Typo"\nsuite = "metaworld"\ntasks = ["buton-press"]\n')
+    r = study_cli("run", typo, "--out", tmp_path / "out")
+    assert r.returncode == 2 and "[[groups]] 'Typo': unknown metaworld task 'buton-press'" in r.stderr, r.stderr
+    key = tmp_path / "key.toml"
+    key.write_text(SMOKE.read_text().replace("batch-size = 16", "bacth-size = 16"))
+    r = study_cli("run", key, "--out", tmp_path / "out")
+    assert r.returncode == 2 and "[train] bacth-size (did you mean batch-size?)" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+
+
 def test_done_means_same_settings_same_inputs_and_valid_outputs(tmp_path):
     train = lambda path, device="cpu": next(s for s in plan_stages(load_study(path), device) if s.id.startswith("train-")
                                             and "stamp" in s.id)
@@ -176,16 +192,16 @@ def finished_study(tmp_path_factory):
 def test_a_failing_stage_is_named_and_the_others_finish(finished_study):
     _, out, r = finished_study
     assert r.returncode == 1, r.stdout + r.stderr
-    assert "failed: collect metaworld/no-such-task" in r.stderr and "no-such-task" in r.stderr
-    assert "log: " + str(out / "logs" / "collect-metaworld-no-such-task.log") in r.stderr
-    assert (out / "logs" / "collect-metaworld-no-such-task.log").read_text().count("# attempt ") == 2  # retried once
+    assert "failed: collect adroit/door" in r.stderr and "no DAPG expert weights" in r.stderr
+    assert "log: " + str(out / "logs" / "collect-adroit-door.log") in r.stderr
+    assert (out / "logs" / "collect-adroit-door.log").read_text().count("# attempt ") == 2  # retried once
     status = json.loads((out / "study_status.json").read_text())["stages"]
-    assert status["collect-metaworld-no-such-task"]["status"] == "failed"
-    assert status["train-metaworld-no-such-task-stamp-seed0"]["status"] == "blocked"
-    good = [s for s in status.values() if "no-such-task" not in s["id"]]
+    assert status["collect-adroit-door"]["status"] == "failed"
+    assert status["train-adroit-door-stamp-seed0"]["status"] == "blocked"
+    good = [s for s in status.values() if "adroit-door" not in s["id"]]
     assert len(good) == 10 and all(s["status"] == "done" for s in good)
     table = (out / "report" / "table.md").read_text()
-    assert "| Broken | no-such-task | stamp | 0 of 1 | seed 0 blocked: train (needs collect metaworld/no-such-task, which failed)" in table
+    assert "| Broken | door | stamp | 0 of 1 | seed 0 blocked: train (needs collect adroit/door, which failed)" in table
     assert "| all | stamp | 3 × 1 | incomplete (1 of 3 runs without a number)" in table
     assert (out / "report" / "metaworld_easy.png").stat().st_size > 0
 
@@ -246,7 +262,7 @@ def test_a_kept_study_continues_without_its_checkpoints(finished_study, tmp_path
     out = tmp_path / "again"
     shutil.copytree(kept, out)
     states = {s.id: state_on_disk(s, out)[0] for s in plan_stages(load_study(out / "study.toml"), "cpu")}
-    assert sum(v == "done" for v in states.values()) == 10 and states["collect-metaworld-no-such-task"] == "todo"
+    assert sum(v == "done" for v in states.values()) == 10 and states["collect-adroit-door"] == "todo"
     easy = lambda o: [line for line in (o / "report" / "table.md").read_text().splitlines() if line.startswith("| MetaWorld Easy |")]
     write_report(out)
     assert easy(out) == easy(done_out) and len(easy(out)) == 6  # 2 policies; 2 tasks x 2 policies

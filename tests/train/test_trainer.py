@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from stamp_ms.checkpoint import policy_from_checkpoint
 from stamp_ms.data import WindowConfig, WindowDataset
 from stamp_ms.data.stretch_batches import StretchDataset, collate_stretches
 from stamp_ms.errors import StampError
 from stamp_ms.models import make_config, make_policy
 from tests.conftest import REPO
 from train.trainer import TrainConfig, Trainer, held_out_action_error
-from stamp_ms.checkpoint import policy_from_checkpoint
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
@@ -109,6 +109,13 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
     b = window_batch(ds, range(8))
     g = lambda: torch.Generator().manual_seed(3)
     assert torch.equal(policy.predict_action(b, generator=g()), full.ema.model.predict_action(b, generator=g()))
+
+
+def test_a_file_without_held_out_demos_is_said(reach_dataset, tmp_path, capsys):
+    """Issue #26: no demo in mask/valid means no held-out error and no best.pt; training says so before it starts."""
+    Trainer(TrainConfig(data=str(reach_dataset[0]), out=str(tmp_path), steps=1, batch_size=16), make_config("stamp", "tiny"))
+    err = capsys.readouterr().err
+    assert "holds no demos in mask/valid" in err and "writes no best.pt" in err
 
 
 def test_ddp_with_two_gloo_processes_matches_one_process(small_dataset, tmp_path):

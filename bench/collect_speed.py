@@ -1,8 +1,8 @@
 """Collection throughput beside its floor, measured in one run.
 
-  python bench/datagen.py [--task reach] [--episodes 4] [--workers 2] [--json out.json]
-  python bench/datagen.py --suite maniskill --task PickCube-v1 --episodes 3
-  python bench/datagen.py --suite adroit --task door --episodes 2
+  python bench/collect_speed.py [--task reach] [--episodes 4] [--workers 2] [--json out.json]
+  python bench/collect_speed.py --suite maniskill --task PickCube-v1 --episodes 3
+  python bench/collect_speed.py --suite adroit --task door --episodes 2
 
 floor      : simulator step + depth render + Open3D FPS alone, per step (no expert,
              no back-projection/crop, no storage) - what any point-cloud collector pays;
@@ -16,15 +16,9 @@ Target: per-worker throughput >= 70% of the floor.
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
-
-# This file is named like the `datagen` package it measures; run as a script, its folder would
-# come first on sys.path and shadow the package. Drop that entry before importing it.
-if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    sys.path.pop(0)
-
-import argparse
 import tempfile
 import time
 from pathlib import Path

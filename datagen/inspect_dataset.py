@@ -1,17 +1,9 @@
 """Inspect a demonstration file: episodes, lengths, success, shapes, value ranges; draw clouds; replay.
 
-  python datagen/inspect.py data/metaworld/assembly.h5
-  python datagen/inspect.py data/metaworld/assembly.h5 --render clouds.png --demo 0
-  python datagen/inspect.py data/metaworld/assembly.h5 --replay 0
+  python datagen/inspect_dataset.py data/metaworld/assembly.h5
+  python datagen/inspect_dataset.py data/metaworld/assembly.h5 --render clouds.png --demo 0
+  python datagen/inspect_dataset.py data/metaworld/assembly.h5 --replay 0
 """
-
-import os
-import sys
-
-# datagen/inspect.py is named like the standard library's `inspect`; a script here would put
-# this folder first on sys.path and shadow it. Drop that entry before anything imports `inspect`.
-if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    sys.path.pop(0)
 
 import argparse
 import json
@@ -25,7 +17,7 @@ from stamp_ms.errors import DatasetError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="datagen/inspect.py", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="datagen/inspect_dataset.py", description=__doc__.split("\n\n")[0])
     p.add_argument("file", type=input_file, help="a stamp-ms .h5 dataset")
     p.add_argument("--render", type=output_file, metavar="OUT.png", help="draw point-cloud frames of --demo into a PNG")
     p.add_argument("--demo", type=non_negative_int, default=0, help="demo index for --render")
