@@ -37,11 +37,6 @@ from stamp_ms.data.hdf5_format import _put, decode_attr, demo_keys, open_dataset
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.output_lock import exclusive_output
 
-# Suites refused up front, with the reason: a restored state does not reproduce their stored observations.
-NOT_REPRODUCIBLE = {
-    "adroit": "the step (gymnasium's MuJoCo step, 5 physics substeps, no mj_forward after them) observes the body "
-              "positions of the last substep, which the stored per-step states do not hold",
-}
 NEW_OBS_KEYS = ("point_cloud", "point_rgb")  # what a recloud writes anew; every other array is copied
 CHECKED_OBS_KEYS = ("agent_pos", "full_state")  # recomputed from the restored state and compared with the stored
 
@@ -89,13 +84,10 @@ def read_source(path: Path) -> Source:
     except (KeyError, TypeError, ValueError) as e:
         raise DatasetError(f"{path} has no readable collection config ({type(e).__name__}: {e}); it cannot be "
                            "reclouded. Re-collect it with datagen/collect.py.") from e
-    if cfg.suite in NOT_REPRODUCIBLE:
-        raise StampError(f"{path} cannot be reclouded: in {cfg.suite}, {NOT_REPRODUCIBLE[cfg.suite]}, so restored states "
-                         "would not give the observations the demos were recorded with. Collect the dataset again "
-                         "with the new observation options (datagen/collect.py).")
-    if suite_class(cfg.suite).observe_state is PointCloudEnv.observe_state:  # an unknown suite says so here, too
-        raise StampError(f"{path} cannot be reclouded: the {cfg.suite} adapter cannot render a stored simulator state "
-                         "(metaworld's can). Collect the dataset again with the new "
+    reason = suite_class(cfg.suite).cannot_reobserve  # an unknown suite says so here, too
+    if reason:
+        raise StampError(f"{path} cannot be reclouded: in {cfg.suite}, {reason}, so restored states would not give the "
+                         "observations the demos were recorded with. Collect the dataset again with the new "
                          "observation options (datagen/collect.py).")
     return Source(path, sha256_of(path), cfg, attrs, demos, steps)
 

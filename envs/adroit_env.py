@@ -73,6 +73,12 @@ CROPS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] 
 
 @register_suite("adroit")
 class AdroitEnv(MujocoPointCloudEnv):
+    # An episode ends at its first success, as MetaWorld's: DP3's Adroit runner counts success at any step, so the
+    # rate is the same and the steps after it are saved.
+    runs_to_limit = False
+    cannot_reobserve = ("the step (gymnasium's MuJoCo step, 5 physics substeps, no mj_forward after them) observes the "
+                        "body positions of the last substep, which the stored per-step states do not hold")
+
     def __init__(self, task: str, obs_config: ObsConfig, expert_weights: str, expert_noise: float) -> None:
         super().__init__(task, obs_config)
         self._sim = gym.make(ENV_IDS[task], disable_env_checker=True).unwrapped  # no TimeLimit: collection sets the length

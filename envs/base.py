@@ -70,6 +70,10 @@ class PointCloudEnv(abc.ABC):
 
     suite: ClassVar[str] = ""
     action_dim: int  # a class constant for most suites; ManiSkill sets it per task and control mode
+    # ---- the suite's rules (read by evaluation and recloud, which know no suite by name) ----
+    runs_to_limit: ClassVar[bool] = False  # evaluation episodes ignore success and run to their step limit
+    # why a restored state does not give the observation it was recorded with ("": it does; datagen/recloud.py)
+    cannot_reobserve: ClassVar[str] = ""
 
     def __init__(self, task: str, obs_config: ObsConfig) -> None:
         self.task = task
@@ -119,6 +123,12 @@ class PointCloudEnv(abc.ABC):
     def default_max_steps(cls, task: str) -> int:
         """Steps per episode: fixed-length collection for per-step experts, the rollout budget for evaluation."""
         return 200
+
+    @classmethod
+    def evaluation_max_steps(cls, task: str, dataset: dict[str, Any], collect_max_steps: int) -> int:
+        """The evaluation episode length of a dataset (its checkpoint's `dataset` entry): by default the collection's
+        step budget."""
+        return collect_max_steps
 
     @classmethod
     def check_env_options(cls, options: dict[str, Any]) -> dict[str, Any]:
@@ -180,9 +190,10 @@ class PointCloudEnv(abc.ABC):
 
     def observe_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
         """The observation of a stored state, rendered without stepping (`datagen/recloud.py`): call it for an
-        episode's states in order, after `reset_to` of that episode. Suites that cannot do so keep this refusal."""
-        raise StampError(f"the {self.suite} adapter cannot render a stored simulator state, so its datasets cannot "
-                         "be reclouded; collect the dataset again with the new observation options")
+        episode's states in order, after `reset_to` of that episode. Suites that cannot do so keep this refusal
+        and say why in `cannot_reobserve`."""
+        raise StampError(f"the {self.suite} adapter cannot render a stored simulator state ({self.cannot_reobserve}), so "
+                         "its datasets cannot be reclouded; collect the dataset again with the new observation options")
 
     @abc.abstractmethod
     def camera_pose(self) -> CameraPose: ...

@@ -14,6 +14,7 @@ every step goes through this adapter and is recorded; the episode ends where the
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
@@ -101,6 +102,12 @@ def env_kwargs(task: str, obs: ObsConfig, control_mode: str, sim_backend: str, r
     camera = view.sensor_config(obs.width, obs.height) if obs.camera == "workspace" else {"width": obs.width, "height": obs.height}
     return {"obs_mode": "pointcloud", "num_envs": num_envs, "sim_backend": sim_backend, "control_mode": control_mode,
             "robot_uids": robot_uids, "render_mode": "rgb_array", "sensor_configs": {"base_camera": camera}}
+
+
+def registered_max_steps(task: str) -> int | None:
+    """The episode limit ManiSkill registers for `task` (the made env's own spec does not carry it)."""
+    spec = REGISTERED_ENVS.get(task)
+    return int(spec.max_episode_steps) if spec is not None and spec.max_episode_steps else None
 
 
 def segment_groups(sim: Any) -> tuple[dict[str, np.ndarray], dict[int, str]]:
@@ -206,6 +213,10 @@ class _ActionLog(gym.Wrapper):
 
 @register_suite("maniskill")
 class ManiSkillEnv(PointCloudEnv):
+    # As ManiSkill's baselines evaluate, so that both success_once and success_at_end mean something
+    runs_to_limit = True
+    cannot_reobserve = "its state hook is observe_current, which renders the simulator as it stands"
+
     def __init__(self, task: str, obs_config: ObsConfig, control_mode: str, sim_backend: str, robot_uids: str | None) -> None:
         super().__init__(task, obs_config)
         if obs_config.camera not in CAMERAS:
@@ -249,6 +260,20 @@ class ManiSkillEnv(PointCloudEnv):
     @classmethod
     def default_max_steps(cls, task: str) -> int:
         return 400  # a budget: planned episodes end with their plan (PickCube ~100 steps)
+
+    @classmethod
+    def evaluation_max_steps(cls, task: str, dataset: dict[str, Any], collect_max_steps: int) -> int:
+        """The task's registered `max_episode_steps` raised to 1.5 x the demos' mean length, rounded up to 10:
+        motion-planned PickCube demos run 50-86 steps against a registered 50, and ManiSkill's own diffusion-policy
+        baseline evaluates them with 100. A file that does not store the registered limit (written before it did)
+        gets it from ManiSkill's registry."""
+        registered = (dataset.get("env_args") or {}).get("max_episode_steps") or registered_max_steps(task)
+        demos, steps = int(dataset.get("num_demos") or 0), int(dataset.get("total_steps") or 0)
+        if not registered:  # a task registered without a limit: the collection's budget
+            registered = collect_max_steps
+        if not demos or not steps:
+            return int(registered)
+        return max(int(registered), int(math.ceil(1.5 * steps / demos / 10) * 10))
 
     @classmethod
     def check_env_options(cls, options: dict[str, Any]) -> dict[str, Any]:
@@ -404,7 +429,7 @@ class ManiSkillEnv(PointCloudEnv):
             "env_name": self.task,
             "type": "maniskill",
             "env_kwargs": self.env_kwargs,
-            "max_episode_steps": getattr(self._env.spec, "max_episode_steps", None),
+            "max_episode_steps": registered_max_steps(self.task),
             "state_layout": self.state_layout,
             "versions": {"mani-skill": mani_skill.__version__, "sapien": metadata.version("sapien")},
         }

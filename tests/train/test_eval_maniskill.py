@@ -67,3 +67,14 @@ def test_the_default_maniskill_episode_length_follows_the_demos():
     assert default_max_steps(dataset, spec) == 110  # 1.5 x 70 = 105, rounded up to 110 (above the registered 50)
     assert default_max_steps({**dataset, "total_steps": 200}, spec) == 50  # short demos: the registered limit
     assert default_max_steps({"env_args": {"max_episode_steps": 50}}, spec) == 50
+    # issue #25: a file written before collection stored the registered limit (None) gets it from ManiSkill's registry,
+    # not the collection's budget of 400
+    assert default_max_steps({**dataset, "env_args": {"max_episode_steps": None}}, spec) == 110
+    assert default_max_steps({"env_args": {}, "num_demos": 2, "total_steps": 40}, spec) == 50
+
+
+def test_a_collected_maniskill_file_stores_the_registered_limit(maniskill_dataset):
+    """Issue #25: the dataset's env_args carry the task's registered max_episode_steps (PickCube-v1: 50)."""
+    from stamp_ms.data import read_info
+
+    assert read_info(maniskill_dataset[0]).env_args["max_episode_steps"] == 50

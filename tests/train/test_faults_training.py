@@ -131,8 +131,9 @@ def test_resume_with_other_training_options_is_refused(small_dataset, tmp_path):
     make_trainer(small_dataset, out, steps=3).train(progress=False)
     for change, said in (({"stretch": 4}, "stretch: existing 16 vs requested 4"), ({"lr": 2e-3}, "lr: existing 0.001"),
                          ({"seed": 1}, "seed: existing 0 vs requested 1")):
-        with pytest.raises(StampError, match=r"(?s)other training options:.*" + re.escape(said) + ".*--stretch 16"):
+        with pytest.raises(StampError, match=r"(?s)other training options:.*" + re.escape(said)) as e:
             make_trainer(small_dataset, out, steps=6, **change).load(out / "latest.pt")
+        assert ("--stretch 16" in str(e.value)) == ("stretch" in change)  # the old default's hint only where it applies
     make_trainer(small_dataset, out, steps=6, save_every=5).load(out / "latest.pt")  # more steps, other save points
 
 

@@ -6,20 +6,14 @@ trained on. Episode j of seed s starts from `episode_seed(s, j, EVAL_STREAM)`:
 never a variation the demos were collected from (those come from
 COLLECT_STREAM), and the same episodes however many environments run them.
 
-Episode length and end, per suite: MetaWorld episodes run the collection's
-step budget and end at their first success. ManiSkill episodes run to their
-step limit whatever happens (as ManiSkill's baselines evaluate, so that both
-`success_once` and `success_at_end` mean something), and the limit is the
-task's registered `max_episode_steps` raised to 1.5 x the demos' mean length
-(rounded up to 10): motion-planned PickCube demos run 50-86 steps against a
-registered 50, and ManiSkill's own diffusion-policy baseline evaluates them
-with 100.
+Episode length and end are the suite's rules (`PointCloudEnv.runs_to_limit` and `evaluation_max_steps`):
+MetaWorld and Adroit episodes run the collection's step budget and end at their first success; ManiSkill
+episodes run to their step limit whatever happens, which its demos' lengths set.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -28,6 +22,7 @@ import torch
 
 from envs.batched import BatchedEnv
 from envs.env_spec import RolloutSpec
+from envs.registry import suite_class
 from envs.seeding import EVAL_STREAM, episode_seed
 from envs.worker_pool import WorkerPoolEnv
 from stamp_ms.errors import StampError
@@ -37,18 +32,10 @@ from stamp_ms.rollout.video import compose_frame, write_video
 from train.rollout.runner import EvalResult, run_episodes
 from train.rollout.thread_placement import threads_beside
 
-RUN_TO_LIMIT_SUITES = ("maniskill",)  # episodes ignore success and run to their step limit
-
 
 def default_max_steps(dataset: dict[str, Any], spec: RolloutSpec) -> int:
-    """The evaluation episode length a dataset implies (the rule in this module's docstring)."""
-    if spec.suite != "maniskill":
-        return spec.max_steps
-    registered = int((dataset.get("env_args") or {}).get("max_episode_steps") or spec.max_steps)
-    demos, steps = int(dataset.get("num_demos") or 0), int(dataset.get("total_steps") or 0)
-    if not demos or not steps:
-        return registered
-    return max(registered, int(math.ceil(1.5 * steps / demos / 10) * 10))
+    """The evaluation episode length a dataset implies: its suite's rule (`evaluation_max_steps`)."""
+    return suite_class(spec.suite).evaluation_max_steps(spec.task, dataset, spec.max_steps)
 
 
 def rollout_spec(checkpoint: dict[str, Any], source: str = "the checkpoint", max_steps: int | None = None) -> RolloutSpec:
@@ -59,7 +46,8 @@ def rollout_spec(checkpoint: dict[str, Any], source: str = "the checkpoint", max
 
 
 def runs_to_limit(spec: RolloutSpec) -> bool:
-    return spec.suite in RUN_TO_LIMIT_SUITES
+    """Whether the suite's episodes ignore success and run to their step limit (its `runs_to_limit`)."""
+    return suite_class(spec.suite).runs_to_limit
 
 
 def eval_seeds(seed: int, episodes: int) -> list[int]:
