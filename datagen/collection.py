@@ -13,13 +13,10 @@ from __future__ import annotations
 
 import json
 import os
-import shlex
 import shutil
-import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
-from importlib import metadata
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Callable
@@ -35,9 +32,8 @@ from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, write_dataset, write_episode
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.output_lock import exclusive_output
+from stamp_ms.provenance import package_versions, provenance
 from stamp_ms.worker_lifetime import children_ignore_interrupts, die_with_parent, stop_worker_processes
-
-PACKAGES = ("stamp-ms", "numpy", "torch", "open3d", "h5py", "gymnasium", "mujoco", "metaworld", "gymnasium-robotics", "mani-skill", "sapien")
 
 
 @dataclass(frozen=True)
@@ -70,21 +66,6 @@ def migrated(settings: dict[str, Any]) -> dict[str, Any]:
         return CollectConfig.from_dict(settings).to_dict()
     except (KeyError, TypeError, ValueError):
         return settings
-
-
-def provenance(command: str = "") -> dict[str, str]:
-    """How and when a file was made: the command line (this process's by default) and the time."""
-    return {"command": command or shlex.join([sys.executable, *sys.argv]), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-
-
-def package_versions() -> dict[str, str]:
-    out = {}
-    for name in PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
 
 
 # ---- one episode ----------------------------------------------------------

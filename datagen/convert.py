@@ -33,11 +33,11 @@ from typing import Iterator
 
 import numpy as np
 
-from datagen.collection import provenance
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from stamp_ms.cli import fraction, input_path, output_path, positive_int, run_main
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.errors import DatasetError, StampError
+from stamp_ms.provenance import provenance
 
 _REQUIRED = ("data/point_cloud", "data/state", "data/action", "meta/episode_ends")
 

@@ -27,10 +27,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from datagen.collection import provenance
 from stamp_ms.atomic_files import atomic_dir, write_failure
 from stamp_ms.data.hdf5_format import DatasetInfo, decode_attr, demo_keys, open_dataset, read_array, read_info
 from stamp_ms.errors import DatasetError, StampError
+from stamp_ms.provenance import provenance
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # LeRobot's defaults: files per chunk folder, MB per data file

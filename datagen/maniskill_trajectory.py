@@ -16,11 +16,12 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator
 import h5py
 import numpy as np
 
-from datagen.collection import CollectConfig, package_versions, provenance
+from datagen.collection import CollectConfig
 from envs import ObsConfig, PointCloudEnv, make_env, suite_class
 from stamp_ms.atomic_files import atomic_path, write_json_atomic
 from stamp_ms.data.hdf5_format import Episode, decode_attr, demo_keys, open_dataset, write_dataset
 from stamp_ms.errors import DatasetError, StampError
+from stamp_ms.provenance import package_versions, provenance
 
 if TYPE_CHECKING:
     import gymnasium as gym  # imported where ManiSkill is used

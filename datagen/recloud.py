@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from datagen.collect import check_output_path
-from datagen.collection import CollectConfig, PartsDir, package_versions, provenance
+from datagen.collection import CollectConfig, PartsDir
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from envs import ObsConfig, PointCloudEnv, make_env, suite_class
 from stamp_ms.atomic_files import atomic_path, is_disk_full
@@ -36,6 +36,7 @@ from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import _put, decode_attr, demo_keys, open_dataset, read_array, write_dataset
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.output_lock import exclusive_output
+from stamp_ms.provenance import package_versions, provenance
 
 NEW_OBS_KEYS = ("point_cloud", "point_rgb")  # what a recloud writes anew; every other array is copied
 CHECKED_OBS_KEYS = ("agent_pos", "full_state")  # recomputed from the restored state and compared with the stored
