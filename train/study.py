@@ -29,7 +29,7 @@ from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
 from stamp_ms.cli import input_dir, input_file, output_dir, positive_int, run_main
 from stamp_ms.errors import StampError
 from stamp_ms.output_lock import exclusive_output
-from train.study_plan import Stage, StudyConfig, check_task_names, load_study, plan_stages
+from train.study_plan import STAGE_KINDS, Stage, StudyConfig, check_task_names, load_study, plan_stages
 from train.study_report import write_report
 from train.study_stages import execute, keep_finished, state_on_disk
 
@@ -111,9 +111,8 @@ def fit_to_nodes(stages: list[Stage], nodes: list[dict[str, float]], local: bool
     for s in stages:
         if s.num_cpus > biggest:
             if not local:
-                option = {"collect": "[collect] workers", "train": "[train] rollout-envs", "eval": "[eval] num-envs"}[s.kind]
                 raise StampError(f"stage {s.label} asks for {s.num_cpus:g} CPUs, more than any node of the cluster has "
-                                 f"({biggest:g}); lower {option}")
+                                 f"({biggest:g}); lower [{s.kind}] {STAGE_KINDS[s.kind].processes_option}")
             s = replace(s, num_cpus=float(biggest))
         if s.num_gpus and not any(n.get("GPU", 0) >= s.num_gpus and n.get("CPU", 0) >= s.num_cpus for n in nodes):
             raise StampError(f"stage {s.label} needs a GPU and {s.num_cpus:g} CPUs on one node; no node has both")

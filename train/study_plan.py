@@ -36,15 +36,31 @@ from stamp_ms.cli import paths_unchecked
 from stamp_ms.errors import StampError
 from stamp_ms.models.config import POLICIES
 
-STAGE_PROGRAMS = {"collect": "datagen.collect", "train": "train.run", "eval": "train.eval"}
-RESERVED = {"collect": {"suite", "task", "out", "list-tasks"},
-            "train": {"data", "policy", "seed", "out", "resume", "final-episodes", "device"},
-            "eval": {"ckpt", "seed", "json", "device"}}
-# Options that change how a stage runs, not what it measures (the programs give the same numbers whatever
-# they are): left out of a stage's settings, so a study moves from a laptop to a cluster without redoing it.
-EXECUTION_ONLY = {"collect": {"workers"},
-                  "train": {"device", "rollout_envs", "workers", "save_every", "wandb", "wandb_project", "video_episodes"},
-                  "eval": {"device", "num_envs", "quiet", "video", "video_episodes"}}
+
+@dataclass(frozen=True)
+class StageKind:
+    """What the study knows of one kind of stage: the program it runs, the options the study sets per stage, the
+    options that change how a stage runs but not what it measures (left out of its settings, so a study moves from
+    a laptop to a cluster without redoing it), and the option that sets how many processes (CPUs) it starts."""
+
+    program: str
+    reserved: frozenset[str]
+    execution_only: frozenset[str]
+    processes_option: str
+
+    @property
+    def script(self) -> str:
+        return self.program.replace(".", "/") + ".py"
+
+
+STAGE_KINDS = {
+    "collect": StageKind("datagen.collect", frozenset({"suite", "task", "out", "list-tasks"}), frozenset({"workers"}), "workers"),
+    "train": StageKind("train.run", frozenset({"data", "policy", "seed", "out", "resume", "final-episodes", "device"}),
+                       frozenset({"device", "rollout_envs", "workers", "save_every", "wandb", "wandb_project", "video_episodes"}),
+                       "rollout-envs"),
+    "eval": StageKind("train.eval", frozenset({"ckpt", "seed", "json", "device"}),
+                      frozenset({"device", "num_envs", "quiet", "video", "video_episodes"}), "num-envs"),
+}
 STUDY_KEYS = {"name", "description", "budget", "policies", "seeds", "retries", "device"}
 GROUP_KEYS = {"name", "suite", "tasks"}
 
@@ -74,7 +90,7 @@ class Stage:
     @property
     def shell(self) -> str:
         """The same run by hand, from the study's folder."""
-        return shlex.join(["python", STAGE_PROGRAMS[self.kind].replace(".", "/") + ".py", *self.argv])
+        return shlex.join(["python", STAGE_KINDS[self.kind].script, *self.argv])
 
 
 def run_dir(suite: str, task: str, policy: str, seed: int) -> str:
@@ -179,7 +195,7 @@ def options_for(section: dict[str, Any], kind: str, *keys: str, extra: dict[str,
     for k in keys:
         opts.update(section.get(k, {}))
     opts.update(extra or {})
-    bad = RESERVED[kind] & set(opts)
+    bad = STAGE_KINDS[kind].reserved & set(opts)
     if bad:
         raise StampError(f"[{kind}] sets {sorted(bad)}, which the study sets per stage; remove them")
     return opts
@@ -199,14 +215,14 @@ def to_argv(opts: dict[str, Any]) -> list[str]:
 def parse_argv(kind: str, argv: list[str], where: str) -> argparse.Namespace:
     """Parse with the program's own parser, so a typo fails before any stage runs, with argparse's message (paths
     are relative to the study's folder and made by earlier stages: not checked here)."""
-    parser = importlib.import_module(STAGE_PROGRAMS[kind]).build_parser()
+    parser = importlib.import_module(STAGE_KINDS[kind].program).build_parser()
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err), paths_unchecked():
             return parser.parse_args(argv)
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
-        raise StampError(f"{where}: {STAGE_PROGRAMS[kind].replace('.', '/')}.py refuses these options: "
+        raise StampError(f"{where}: {STAGE_KINDS[kind].script} refuses these options: "
                          f"{lines[-1] if lines else shlex.join(argv)}{_unknown_keys(parser, argv, kind)}") from None
 
 
@@ -233,7 +249,7 @@ def check_task_names(cfg: StudyConfig, path: str | Path) -> None:
 
 def stage_settings(kind: str, args: argparse.Namespace) -> dict[str, Any]:
     """What a stage's outputs depend on: every parsed option but the execution-only ones, defaults filled in."""
-    return json.loads(json.dumps({k: v for k, v in sorted(vars(args).items()) if k not in EXECUTION_ONLY[kind]}, default=str))
+    return json.loads(json.dumps({k: v for k, v in sorted(vars(args).items()) if k not in STAGE_KINDS[kind].execution_only}, default=str))
 
 
 def plan_stages(cfg: StudyConfig, device: str) -> list[Stage]:

@@ -24,7 +24,7 @@ from typing import Any
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.source_version import source_commit
 from stamp_ms.worker_lifetime import die_with_parent
-from train.study_plan import STAGE_PROGRAMS, Stage, parse_argv, stage_settings
+from train.study_plan import STAGE_KINDS, Stage, parse_argv, stage_settings
 
 
 def argv_value(stage: Stage, option: str) -> str:
@@ -151,7 +151,7 @@ def execute(stage: Stage, out: str, attempts: int, *upstream: dict[str, Any]) ->
             f.write(f"# attempt {attempt} of {attempts}, {time.strftime('%Y-%m-%d %H:%M:%S')}, in {out}: "
                     f"{stage.shell}{' --resume' if '--resume' in argv else ''}\n")
             f.flush()
-            rc = subprocess.run([sys.executable, "-m", STAGE_PROGRAMS[stage.kind], *argv], cwd=out, stdout=f, stderr=subprocess.STDOUT,
+            rc = subprocess.run([sys.executable, "-m", STAGE_KINDS[stage.kind].program, *argv], cwd=out, stdout=f, stderr=subprocess.STDOUT,
                                 env=stage_env(stage), preexec_fn=partial(die_with_parent, os.getpid())).returncode
         if rc == 0 and outputs_valid(stage, out):
             wall = time.time() - t0
