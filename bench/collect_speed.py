@@ -28,7 +28,7 @@ import numpy as np
 from datagen.collection import CollectConfig, collect, run_expert_episode
 from envs import make_env, suite_class
 from stamp_ms.atomic_files import write_json_atomic
-from stamp_ms.cli import output_file, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
 from stamp_ms.pointcloud import depth_to_world_points, farthest_point_sample
 
 
@@ -84,13 +84,13 @@ def measure_worker(cfg: CollectConfig, episodes: int) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--suite", default="metaworld")
-    p.add_argument("--task", default="reach")
-    p.add_argument("--episodes", type=positive_int, default=4)
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, description=__doc__.split("\n\n")[0])
+    p.add_argument("--suite", default="metaworld", help="suite to collect from")
+    p.add_argument("--task", default="reach", help="task to collect")
+    p.add_argument("--episodes", type=positive_int, default=4, help="episodes per measurement")
     p.add_argument("--max-steps", type=positive_int, default=None, help="default: the suite's (metaworld 200, maniskill 400, adroit 300 / relocate 200)")
-    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1)
-    p.add_argument("--json", type=output_file)
+    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="worker processes of the parallel measurement")
+    p.add_argument("--json", type=output_file, help="also write the table as JSON here")
     return p
 
 

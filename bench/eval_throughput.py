@@ -25,7 +25,7 @@ from datagen.collection import CollectConfig, collect
 from envs import suite_class
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.checkpoint import checkpoint_dataset
-from stamp_ms.cli import output_file, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
 from stamp_ms.data import read_info
 from stamp_ms.models import POLICIES, make_config
 from train.rollout.evaluation import RolloutEvaluator, rollout_spec
@@ -33,15 +33,15 @@ from train.trainer import TrainConfig, Trainer
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("--suite", default="metaworld")
-    p.add_argument("--task", default="button-press")
+    p.add_argument("--suite", default="metaworld", help="suite of the evaluated task")
+    p.add_argument("--task", default="button-press", help="evaluated task")
     p.add_argument("--workers", type=positive_int, default=2, help="collection processes and evaluation environments")
     p.add_argument("--episodes", type=positive_int, default=4, help="episodes collected, and evaluated per policy")
-    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"])
-    p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
-    p.add_argument("--json", type=output_file)
+    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"], help="model size of every policy")
+    p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES, help="policies to measure")
+    p.add_argument("--json", type=output_file, help="also write the table as JSON here")
     return p
 
 

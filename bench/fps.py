@@ -17,18 +17,18 @@ import numpy as np
 import torch
 
 from stamp_ms.atomic_files import write_json_atomic
-from stamp_ms.cli import output_file, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
 from stamp_ms.pointcloud import CropBox, make_cloud
 from stamp_ms.pointcloud.batched_sampling import batched_farthest_point_sample, coverage
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--batch", type=positive_int, nargs="+", default=[1, 16])
-    p.add_argument("--points", type=positive_int, default=16384)
-    p.add_argument("--num-points", type=positive_int, default=1024)
-    p.add_argument("--json", type=output_file)
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--batch", type=positive_int, nargs="+", default=[1, 16], help="batch sizes (clouds sampled together)")
+    p.add_argument("--points", type=positive_int, default=16384, help="points per input cloud")
+    p.add_argument("--num-points", type=positive_int, default=1024, help="points kept by the sampling")
+    p.add_argument("--json", type=output_file, help="also write the table as JSON here")
     return p
 
 

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from stamp_ms.atomic_files import write_json_atomic
-from stamp_ms.cli import non_negative_int, output_file, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, non_negative_int, output_file, positive_int, run_main
 from stamp_ms.models import make_config, make_policy
 from stamp_ms.models.streaming import StreamingPolicy
 from stamp_ms.rollout.agent import PolicyAgent
@@ -103,16 +103,16 @@ def time_rounds(calls: dict[str, Callable[[], object]], per_round: int, rounds: 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--preset", nargs="+", default=["paper"], choices=["paper", "small", "tiny", "all"])
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--preset", nargs="+", default=["paper"], choices=["paper", "small", "tiny", "all"], help="model sizes to measure (all: every one)")
     p.add_argument("--batch", nargs="+", type=positive_int, default=[1], help="environments per call")
     p.add_argument("--calls", type=positive_int, default=100, help="timed calls (and chunks of env steps) per variant")
-    p.add_argument("--warmup", type=non_negative_int, default=10)
-    p.add_argument("--num-points", type=positive_int, default=1024)
+    p.add_argument("--warmup", type=non_negative_int, default=10, help="calls before timing starts")
+    p.add_argument("--num-points", type=positive_int, default=1024, help="points per cloud")
     p.add_argument("--no-env-step", action="store_true", help="per-chunk figures only")
-    p.add_argument("--json", type=output_file)
+    p.add_argument("--json", type=output_file, help="also write the table as JSON here")
     return p
 
 

@@ -29,7 +29,7 @@ from envs.env_spec import RolloutSpec
 from envs.registry import suite_class
 from envs.worker_pool import WorkerPoolEnv
 from stamp_ms.atomic_files import write_json_atomic
-from stamp_ms.cli import output_file, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
 from stamp_ms.models import make_config, make_policy
 from stamp_ms.rollout import PolicyAgent
 
@@ -96,13 +96,13 @@ def batched_rates(env: BatchedEnv, steps: int, device: str) -> tuple[float, floa
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="PickCube-v1")
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="PickCube-v1", help="ManiSkill task")
     p.add_argument("--envs", type=positive_int, nargs="+", default=[1, 2], help="worker counts to measure")
     p.add_argument("--steps", type=positive_int, default=60, help="steps per measurement (per env)")
     p.add_argument("--device", default="cpu", help="cuda adds the GPU-simulation rows")
-    p.add_argument("--gpu-envs", type=positive_int, default=256)
-    p.add_argument("--json", type=output_file)
+    p.add_argument("--gpu-envs", type=positive_int, default=256, help="environments of the GPU simulation (on CUDA only)")
+    p.add_argument("--json", type=output_file, help="also write the table as JSON here")
     return p
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from stamp_ms.atomic_files import write_json_atomic
-from stamp_ms.cli import output_file, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.models import make_config
 from train.trainer import TrainConfig, Trainer
@@ -67,14 +67,14 @@ def measure(policy: str, args: argparse.Namespace, data: Path, out: Path) -> dic
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="small")
-    p.add_argument("--batch-size", type=positive_int, default=128)
-    p.add_argument("--stretch", type=positive_int, default=16)
-    p.add_argument("--steps", type=positive_int, default=10)
-    p.add_argument("--num-points", type=positive_int, default=1024)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--json", type=output_file)
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="small", help="model size")
+    p.add_argument("--batch-size", type=positive_int, default=128, help="windows per batch")
+    p.add_argument("--stretch", type=positive_int, default=16, help="consecutive windows per stretch (frame sharing)")
+    p.add_argument("--steps", type=positive_int, default=10, help="timed optimiser steps")
+    p.add_argument("--num-points", type=positive_int, default=1024, help="points per cloud")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--json", type=output_file, help="also write the table as JSON here")
     return p
 
 

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from datagen.collection import CollectConfig, PartsDir, collect
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from envs import SUITES, suite_class
-from stamp_ms.cli import fraction, non_negative_float, output_file, positive_int, run_main, seed
+from stamp_ms.cli import DefaultsHelpFormatter, fraction, non_negative_float, output_file, positive_int, run_main, seed
 from stamp_ms.data.hdf5_format import demo_keys, open_dataset, split_masks
 from stamp_ms.errors import StampError
 
@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="datagen/collect.py",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
         epilog="MetaWorld and Adroit episodes run for exactly --max-steps steps; ManiSkill's motion planners end an episode where "
         "their plan ends (at most --max-steps). Only episodes whose success flag became true are kept. "
         "Suite defaults for camera and crop box: docs/dataset-format.md, docs/maniskill.md and docs/adroit.md.",

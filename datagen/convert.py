@@ -34,7 +34,7 @@ from typing import Iterator
 import numpy as np
 
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
-from stamp_ms.cli import fraction, input_path, output_path, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, fraction, input_path, output_path, positive_int, run_main
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.provenance import provenance
@@ -101,7 +101,7 @@ def dp3_episodes(arrays: dict[str, np.ndarray], ends: np.ndarray, source: str) -
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen/convert.py", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+                                formatter_class=DefaultsHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("input", type=input_path, help="input store or file")
     way = p.add_mutually_exclusive_group(required=True)
     way.add_argument("--from", dest="fmt", choices=["dp3-zarr", "maniskill"], help="import from this format")

@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from stamp_ms.cli import input_file, non_negative_int, output_file, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, input_file, non_negative_int, output_file, positive_int, run_main
 from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset, read_array
 from stamp_ms.errors import DatasetError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="datagen/inspect_dataset.py", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, prog="datagen/inspect_dataset.py", description=__doc__.split("\n\n")[0])
     p.add_argument("file", type=input_file, help="a stamp-ms .h5 dataset")
     p.add_argument("--render", type=output_file, metavar="OUT.png", help="draw point-cloud frames of --demo into a PNG")
     p.add_argument("--demo", type=non_negative_int, default=0, help="demo index for --render")

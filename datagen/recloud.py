@@ -31,7 +31,7 @@ from datagen.collection import CollectConfig, PartsDir
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from envs import ObsConfig, PointCloudEnv, make_env, suite_class
 from stamp_ms.atomic_files import atomic_path, is_disk_full
-from stamp_ms.cli import input_file, output_file, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_file, run_main
 from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import _put, decode_attr, demo_keys, open_dataset, read_array, write_dataset
 from stamp_ms.errors import DatasetError, StampError
@@ -308,7 +308,7 @@ def _copy_masks(path: Path, masks: dict[str, list[str]]) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen/recloud.py", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=DefaultsHelpFormatter)
     p.add_argument("input", type=input_file, metavar="IN.h5", help="a dataset made by datagen/collect.py (read only)")
     p.add_argument("--out", type=output_file, required=True, help="the new .h5 file")
     add_observation_arguments(p.add_argument_group("observation (defaults: the input file's own)"))

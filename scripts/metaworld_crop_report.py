@@ -22,6 +22,7 @@ import numpy as np
 from envs import make_env, suite_class
 from envs.seeding import episode_seed
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.cli import DefaultsHelpFormatter
 from stamp_ms.pointcloud.figures import plot_clouds
 
 STATIC_BODIES = {"world", "tablelink", "RetainingWall", "controller_box", "pedestal_feet", "pedestal"}
@@ -73,7 +74,7 @@ def task_report(task: str, preset: str, every: int = 25) -> tuple[dict, np.ndarr
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=["button-press", "drawer-open", "pick-place", "door-open", "hammer"])
     p.add_argument("--presets", nargs="+", default=["with-table", "default"])
     p.add_argument("--json", type=Path)

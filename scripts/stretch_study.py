@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
+from stamp_ms.cli import DefaultsHelpFormatter
 from stamp_ms.doc_blocks import fill_block
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -132,7 +133,7 @@ def table(rows: list[dict], args: argparse.Namespace) -> str:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=["button-press", "drawer-open"])
     p.add_argument("--stretches", nargs="+", type=int, default=[1, 4, 16])
     p.add_argument("--seeds", nargs="+", type=int, default=[0])

@@ -190,6 +190,18 @@ def require_device(device: str) -> None:
             raise StampError(f"--device {device} was asked for but no CUDA device is visible; use --device cpu")
 
 
+class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The help of every stamp-ms command: the description and epilog as written (usage examples), and argparse's
+    "(default: X)" after an option's help, except where there is nothing to show (no default, a flag's False) or
+    the help already says its default in its own words."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in text.lower():
+            return text
+        return super()._get_help_string(action)
+
+
 def run_main(main: Callable[[], int]) -> None:
     """Run a CLI main: StampError -> message and exit 2; Ctrl-C -> exit 130; a closed stdout (`| head`) -> quiet exit."""
     try:

@@ -20,7 +20,7 @@ import sys
 
 from stamp_ms.atomic_files import write_failure, write_json_atomic
 from stamp_ms.checkpoint import policy_from_checkpoint
-from stamp_ms.cli import input_file, output_dir, output_file, positive_int, require_device, run_main, seed
+from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_dir, output_file, positive_int, require_device, run_main, seed
 from stamp_ms.errors import StampError
 from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit
 from train.rollout.runner import EvaluationAborted
@@ -28,15 +28,15 @@ from train.rollout.runner import EvaluationAborted
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train/eval.py", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=DefaultsHelpFormatter)
     p.add_argument("--ckpt", type=input_file, required=True, help="latest.pt or best.pt written by train/run.py")
-    p.add_argument("--episodes", type=positive_int, default=100)
+    p.add_argument("--episodes", type=positive_int, default=100, help="episodes to run, each from its own seed")
     p.add_argument("--num-envs", type=positive_int, default=8, help="parallel environments (capped at --episodes)")
     p.add_argument("--sim", choices=("auto", "workers", "gpu"), default="auto",
                    help="workers: one process per env; gpu: ManiSkill's GPU simulation (needs CUDA); auto: gpu for ManiSkill with --device cuda")
     p.add_argument("--seed", type=seed, default=0, help="selects the evaluation episodes (never the demos' variations)")
     p.add_argument("--video", type=output_dir, help="write MP4s (camera | point cloud) of the first --video-episodes episodes here")
-    p.add_argument("--video-episodes", type=positive_int, default=1)
+    p.add_argument("--video-episodes", type=positive_int, default=1, help="with --video: how many of the first episodes to record")
     p.add_argument("--json", type=output_file, help="write the report here (success_rate, episodes, mean_episode_length, latency_ms, ...)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (policy inference)")
     p.add_argument("--max-steps", type=positive_int,

@@ -29,6 +29,7 @@ from typing import Any, Callable
 from stamp_ms.atomic_files import write_failure, write_json_atomic
 from stamp_ms.checkpoint import checkpoint_dataset
 from stamp_ms.cli import (
+    DefaultsHelpFormatter,
     Real,
     fraction,
     input_file,
@@ -53,19 +54,19 @@ from train.trainer import TrainConfig, Trainer
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train/run.py", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=DefaultsHelpFormatter)
     p.add_argument("--data", type=input_file, required=True, help="stamp-ms .h5 dataset (trains on mask/train, evaluates on mask/valid)")
-    p.add_argument("--policy", choices=POLICIES, default="stamp")
+    p.add_argument("--policy", choices=POLICIES, default="stamp", help="STAMP or a baseline (docs/baselines.md)")
     p.add_argument("--preset", choices=list(UNET_PRESETS), default="paper", help="U-Net size: paper 512/1024/2048, small 128/256/384, tiny 32/64/128")
     p.add_argument("--epochs", type=positive_int, default=3000, help="passes over the training windows")
     p.add_argument("--steps", type=positive_int, help="optimiser steps (overrides --epochs)")
     p.add_argument("--batch-size", type=positive_int, default=128, help="windows per global batch (split over torchrun processes)")
     p.add_argument("--stretch", type=positive_int, default=TrainConfig.stretch,
                    help="consecutive windows per stretch; their frames are encoded once (1: independent windows, as DP3; docs/stretch-study.md)")
-    p.add_argument("--lr", type=positive_float, default=1e-4)
+    p.add_argument("--lr", type=positive_float, default=1e-4, help="AdamW learning rate after the warm-up (cosine decay to 0)")
     p.add_argument("--warmup-steps", type=non_negative_int, default=500, help="linear learning-rate warm-up before the cosine decay")
-    p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--out", type=output_dir, default=Path("runs/train"))
+    p.add_argument("--seed", type=seed, default=0, help="seeds the weights, the batch order, the noise and the rollouts")
+    p.add_argument("--out", type=output_dir, default=Path("runs/train"), help="run folder: checkpoints, metrics.jsonl, tb/, results.json, videos/")
     p.add_argument("--resume", action="store_true", help="continue from OUT/latest.pt")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader worker processes")
@@ -85,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-pyramid", action="store_true", help="no memory pyramid: only the newest history token")
     a.add_argument("--no-gating", action="store_true", help="fuse read-outs without the gate (f = r)")
     a.add_argument("--no-action-prior", action="store_true", help="no GRU over past actions")
-    a.add_argument("--pyramid-variant", choices=["algorithm1", "window3"], default="algorithm1")
+    a.add_argument("--pyramid-variant", choices=["algorithm1", "window3"], default="algorithm1", help="the memory pyramid's update: the paper's Algorithm 1 or the 3-frame window variant")
     a.add_argument("--time-index", choices=["absolute", "window", "none"], default="absolute",
                    help="stamp: the frames' time embedding indexes the episode step, or the step within the window; none: "
                    "no time embedding, as the baselines")

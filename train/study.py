@@ -26,7 +26,7 @@ from typing import Any
 from tqdm import tqdm
 
 from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
-from stamp_ms.cli import input_dir, input_file, output_dir, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, input_dir, input_file, output_dir, positive_int, run_main
 from stamp_ms.errors import StampError
 from stamp_ms.output_lock import exclusive_output
 from train.study_plan import STAGE_KINDS, Stage, StudyConfig, check_task_names, load_study, plan_stages
@@ -36,19 +36,19 @@ from train.study_stages import execute, keep_finished, state_on_disk
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train/study.py", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+                                formatter_class=DefaultsHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run (or continue) a study", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r = sub.add_parser("run", help="run (or continue) a study", formatter_class=DefaultsHelpFormatter)
     r.add_argument("study", type=input_file, help="study file, e.g. studies/cpu.toml")
     r.add_argument("--out", type=output_dir, required=True, help="the study's folder (shared storage on a cluster)")
     r.add_argument("--address", help="Ray cluster to join (auto, or ray://HOST:PORT); default: start a local Ray in this process")
     r.add_argument("--num-cpus", type=positive_int, help="CPUs of the local Ray (default: all cores)")
     r.add_argument("--dashboard", action="store_true", help="start the Ray dashboard (local Ray) and print its address")
     r.add_argument("--no-report", action="store_true", help="do not write the report at the end")
-    k = sub.add_parser("keep", help="copy what finished, without checkpoints, into a folder that a later run continues")
+    k = sub.add_parser("keep", help="copy what finished, without checkpoints, into a folder that a later run continues", formatter_class=DefaultsHelpFormatter)
     k.add_argument("out", type=input_dir, help="the study's folder (--out of `run`)")
     k.add_argument("--to", type=output_dir, required=True, help="where to copy it (to continue: copy it to a new --out and `run` there)")
-    t = sub.add_parser("report", help="Table I, CSV and bar charts from a study's folder")
+    t = sub.add_parser("report", help="Table I, CSV and bar charts from a study's folder", formatter_class=DefaultsHelpFormatter)
     t.add_argument("out", type=input_dir, help="the study's folder (--out of `run`)")
     t.add_argument("--to", type=output_dir, help="write table.md, table.csv and the charts here (default OUT/report)")
     return p

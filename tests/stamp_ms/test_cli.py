@@ -113,3 +113,19 @@ def test_a_bad_value_creates_nothing(tmp_path, command, args) -> None:
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and "error:" in r.stderr, r.stderr
     assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_help_names_each_default_once(parsers):
+    """Issue #25: every option explains itself; one whose help says its default gets no second "(default: ...)",
+    and none says "(default: None)"."""
+    for command, parser in parsers.items():
+        for prefix, a in value_actions(parser):
+            sub = parser
+            for name in prefix:
+                sub = next(x for x in sub._actions if isinstance(x, argparse._SubParsersAction)).choices[name]
+            assert a.help, f"{command} {option_name(a)} has no help"
+            fmt = sub._get_formatter()
+            text = fmt._get_help_string(a) % {**vars(a), "prog": sub.prog} if a.help else ""
+            own = (a.help or "").lower().count("default")
+            assert text.lower().count("default") == max(own, 1 if a.default not in (None, False) else 0), (command, option_name(a), text)
+            assert "(default: None)" not in text, (command, option_name(a), text)
