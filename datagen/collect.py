@@ -23,7 +23,7 @@ from datagen.collection import CollectConfig, PartsDir, collect
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from envs import SUITES, suite_class
 from stamp_ms.cli import DefaultsHelpFormatter, fraction, non_negative_float, output_file, positive_int, run_main, seed
-from stamp_ms.data.hdf5_format import demo_keys, open_dataset, split_masks
+from stamp_ms.data.hdf5_format import demo_keys, open_dataset, say_if_none_held_out, split_masks
 from stamp_ms.errors import StampError
 
 
@@ -74,19 +74,6 @@ def check_split(out: Path, valid_fraction: float, split_seed: int) -> None:
                          f"--valid-fraction {valid_fraction:g} would list {len(wanted)}. Nothing was changed: the split is made "
                          f"when a file is written. Leave --valid-fraction at the file's value, or collect into another --out "
                          f"for another split.")
-
-
-def note_no_held_out(out: Path, valid_fraction: float) -> None:
-    """Say so when --valid-fraction asked for held-out demos and the file has none (too few demos to spare one)."""
-    with open_dataset(out) as f:
-        names, valid = demo_keys(f), len(f["mask/valid"][()])
-    if valid_fraction == 0 or valid:
-        return
-    enough = next((n for n in range(2, 10_001) if split_masks([f"d{i}" for i in range(n)], valid_fraction, 0)[1]), None)
-    print(f"note: --valid-fraction {valid_fraction:g} of {len(names)} demo(s) holds out none (it rounds to 0, and at least one "
-          f"demo must train), so training on {out} measures no held-out action error and, without rollouts, writes no "
-          f"best.pt. Collect into a new --out with more episodes" + (f" (at least {enough} at this fraction)" if enough else "")
-          + " or a larger --valid-fraction to hold one out.", file=sys.stderr)
 
 
 def check_output_path(out: Path) -> None:
@@ -151,10 +138,10 @@ def main() -> int:
             bar.close()
     if s.new_attempts == 0 and not s.assembled:
         check_split(args.out, args.valid_fraction, cfg.seed)
-        note_no_held_out(args.out, args.valid_fraction)
+        say_if_none_held_out(args.out, args.valid_fraction)
         print(f"{s.out} already holds {s.kept} episodes (>= {args.episodes} requested) with these settings; nothing to do.")
         return 0
-    note_no_held_out(args.out, args.valid_fraction)
+    say_if_none_held_out(args.out, args.valid_fraction)
     if s.new_attempts == 0:
         print(f"assembled {s.out} ({s.kept} episodes of {s.tried} tried) from the attempts an interrupted run had finished; "
               "no new episodes were needed.")

@@ -35,7 +35,7 @@ import numpy as np
 
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from stamp_ms.cli import DefaultsHelpFormatter, fraction, input_path, output_path, positive_int, run_main
-from stamp_ms.data.hdf5_format import Episode, write_dataset
+from stamp_ms.data.hdf5_format import Episode, say_if_none_held_out, write_dataset
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.provenance import provenance
 
@@ -133,6 +133,7 @@ def import_dp3_zarr(args: argparse.Namespace) -> int:
         valid_fraction=args.valid_fraction,
     )
     print(f"converted {n} episodes ({ends[-1]} steps, {n_points} points per cloud) from {args.input} into {args.out}")
+    say_if_none_held_out(args.out, args.valid_fraction)
     return 0
 
 
@@ -156,6 +157,7 @@ def main() -> int:
     else:
         maniskill_trajectory.import_maniskill(args.input, args.out, args.task,
                                               lambda task: obs_config_from_args("maniskill", args, task), args.valid_fraction)
+        say_if_none_held_out(args.out, args.valid_fraction)
     return 0
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -218,6 +219,20 @@ def split_masks(names: list[str], valid_fraction: float, seed: int) -> tuple[lis
     order = np.random.default_rng(seed).permutation(len(names))
     valid = sorted((names[i] for i in order[:n_valid]), key=names.index)
     return [n for n in names if n not in valid], valid
+
+
+def say_if_none_held_out(path: str | os.PathLike, valid_fraction: float) -> None:
+    """A note on stderr when --valid-fraction asked for held-out demos and the written file has none (too few demos
+    to spare one): training on it then measures no held-out error."""
+    with open_dataset(path) as f:
+        names, valid = demo_keys(f), len(f["mask/valid"][()])
+    if valid_fraction == 0 or valid:
+        return
+    enough = next((n for n in range(2, 10_001) if split_masks([f"d{i}" for i in range(n)], valid_fraction, 0)[1]), None)
+    print(f"note: --valid-fraction {valid_fraction:g} of {len(names)} demo(s) holds out none (it rounds to 0, and at least one "
+          f"demo must train), so training on {path} measures no held-out action error and, without rollouts, writes no "
+          f"best.pt. Write it again into a new --out with more episodes" + (f" (at least {enough} at this fraction)" if enough else "")
+          + " or a larger --valid-fraction to hold one out.", file=sys.stderr)
 
 
 def write_dataset(

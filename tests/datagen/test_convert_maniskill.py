@@ -40,6 +40,7 @@ def test_motion_planned_trajectory_imports_and_replays(motion_planned, tmp_path)
     out = tmp_path / "imported.h5"
     r = run_cli("convert", "--from", "maniskill", motion_planned, "--out", out)
     assert r.returncode == 0, r.stderr
+    assert "converted 1 episodes" in r.stdout and "holds out none" in r.stderr  # one demo: said, as collect says it
     info = read_info(out)
     assert (info.suite, info.task, info.num_demos) == ("maniskill", "PickCube-v1", 1)
     assert info.config["source"]["format"] == "maniskill" and info.config["env_options"]["control_mode"] == "pd_joint_pos"
