@@ -8,7 +8,8 @@ evaluates with):
   clouds   our batched env: render, filter, crop and farthest-point sampling per step;
   policy   the same with a tiny untrained STAMP acting for all envs (one batched call per step).
 With --device cuda it adds one ManiSkill env of --gpu-envs scenes on physx_cuda
-(envs/maniskill_batched.py, torch sampling on the GPU) for the same three rows. Steps are
+(envs/maniskill_batched.py, torch sampling on the GPU) for the same three rows, in a fresh process;
+--in-process-backend physx_cpu runs that path with one scene on a CPU (the device rehearsal). Steps are
 counted per env (E envs stepped once = E env-steps). A benchmark, not a test.
 """
 
@@ -18,6 +19,8 @@ import argparse
 import importlib
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 
 import gymnasium as gym
 import numpy as np
@@ -54,20 +57,40 @@ def sim_alone_workers(task: str, num_envs: int, steps: int) -> float:
         vec.close()
 
 
-def sim_alone_gpu(task: str, num_envs: int, steps: int) -> float:
-    env = _state_env(task, "physx_cuda", num_envs)
+def sim_alone_in_process(task: str, backend: str, num_envs: int, steps: int) -> float:
+    env = _state_env(task, backend, num_envs)
+    sync = torch.cuda.synchronize if backend == "physx_cuda" else (lambda: None)
     try:
         env.reset(seed=0)
         act = torch.zeros(num_envs, env.unwrapped.single_action_space.shape[-1], device=env.unwrapped.device)
         env.step(act)
-        torch.cuda.synchronize()
+        sync()
         t0 = time.perf_counter()
         for _ in range(steps):
             env.step(act)
-        torch.cuda.synchronize()
+        sync()
         return num_envs * steps / (time.perf_counter() - t0)
     finally:
         env.close()
+
+
+def in_process_rates(task: str, backend: str, num_envs: int, steps: int, device: str) -> tuple[float, float]:
+    """(clouds, clouds + policy) of ManiSkill's own batched env: one process, E scenes."""
+    spec = RolloutSpec("maniskill", task, suite_class("maniskill").default_obs_config(task), max_steps=10 * steps)
+    from envs.maniskill_batched import ManiSkillBatchedEnv
+
+    env = ManiSkillBatchedEnv(spec, num_envs, device=device, sim_backend=backend)
+    try:
+        return batched_rates(env, steps, device)
+    finally:
+        env.close()
+
+
+def in_fresh_process(fn, *args):
+    """fn(*args) in a new process: SAPIEN switches PhysX to GPU mode process-wide, and ManiSkill holds one GPU
+    simulation per process, so each in-process measurement gets its own."""
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
 
 
 def batched_rates(env: BatchedEnv, steps: int, device: str) -> tuple[float, float]:
@@ -101,7 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--envs", type=positive_int, nargs="+", default=[1, 2], help="worker counts to measure")
     p.add_argument("--steps", type=positive_int, default=60, help="steps per measurement (per env)")
     p.add_argument("--device", default="cpu", help="cuda adds the GPU-simulation rows")
-    p.add_argument("--gpu-envs", type=positive_int, default=256, help="environments of the GPU simulation (on CUDA only)")
+    p.add_argument("--gpu-envs", type=positive_int, default=256, help="scenes of the in-process (GPU) simulation")
+    p.add_argument("--in-process-backend", choices=["physx_cuda", "physx_cpu"],
+                   help="add the rows of ManiSkill's own batched env on this backend (default: physx_cuda with --device cuda, "
+                        "else none; physx_cpu holds one scene, for a rehearsal of the GPU path on a CPU)")
     p.add_argument("--json", type=output_file, help="also write the table as JSON here")
     return p
 
@@ -120,17 +146,12 @@ def main() -> int:
             env.close()
         rows.append({"backend": "physx_cpu workers", "envs": E, "sim": sim, "clouds": clouds, "policy": policy})
         print(f"  {rows[-1]}", file=sys.stderr)
-    if torch.device(args.device).type == "cuda":
-        from envs.maniskill_batched import ManiSkillBatchedEnv
-
-        E = args.gpu_envs
-        sim = sim_alone_gpu(args.task, E, args.steps)
-        env = ManiSkillBatchedEnv(spec, E, device=args.device)
-        try:
-            clouds, policy = batched_rates(env, args.steps, args.device)
-        finally:
-            env.close()
-        rows.append({"backend": "physx_cuda, one process", "envs": E, "sim": sim, "clouds": clouds, "policy": policy})
+    backend = args.in_process_backend or ("physx_cuda" if torch.device(args.device).type == "cuda" else None)
+    if backend:
+        sim = in_fresh_process(sim_alone_in_process, args.task, backend, args.gpu_envs, args.steps)
+        clouds, policy = in_fresh_process(in_process_rates, args.task, backend, args.gpu_envs, args.steps, args.device)
+        rows.append({"backend": f"{backend}, one process", "envs": args.gpu_envs, "sim": sim, "clouds": clouds, "policy": policy})
+        print(f"  {rows[-1]}", file=sys.stderr)
     print(f"ManiSkill {args.task}, {obs_cfg.num_points} points, {args.steps} steps per measurement: env-steps/s")
     print("| backend | envs | sim alone | with clouds | with clouds + STAMP (tiny) |\n| --- | --- | --- | --- | --- |")
     for r in rows:

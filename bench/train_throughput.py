@@ -1,6 +1,6 @@
 """Training throughput of stamp, flowpolicy and dp3 at the same batch and preset, in one run.
 
-  python bench/train_throughput.py [--preset small] [--batch-size 128] [--steps 10] [--device cpu|cuda] [--json out.json]
+  python bench/train_throughput.py [--preset small] [--batch-size 128] [--steps 10] [--device cpu|cuda] [--bf16] [--json out.json]
 
 Each policy trains `--steps` optimiser steps (after 2 warm-up steps) on
 synthetic clouds shaped like the real data (N points, 200-step episodes),
@@ -48,7 +48,7 @@ def measure(policy: str, args: argparse.Namespace, data: Path, out: Path) -> dic
     pcfg = make_config(policy, args.preset)
     total = args.steps + 2
     tcfg = TrainConfig(data=str(data), out=str(out / policy), steps=total, batch_size=args.batch_size, stretch=args.stretch,
-                       device=args.device, eval_every=0, save_every=10**9, log_every=10**9)
+                       device=args.device, eval_every=0, save_every=10**9, log_every=10**9, bf16=args.bf16)
     tr = Trainer(tcfg, pcfg, eval_hook=lambda p, e: {})
     tr.train(progress=False, stop_at=2)  # warm-up: allocator, kernels
     if args.device.startswith("cuda"):
@@ -74,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=positive_int, default=10, help="timed optimiser steps")
     p.add_argument("--num-points", type=positive_int, default=1024, help="points per cloud")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast, as train/run.py --bf16")
     p.add_argument("--json", type=output_file, help="also write the table as JSON here")
     return p
 
@@ -90,7 +91,7 @@ def main() -> int:
     by = {r["policy"]: r for r in rows}
     ratio = by["stamp"]["step_ms"] / by["flowpolicy"]["step_ms"]
     print(f"preset {args.preset}, batch {args.batch_size} windows (stretch {args.stretch}), N={args.num_points}, "
-          f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads")
+          f"device {args.device}{', bf16' if args.bf16 else ''}, torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(f"\n{'policy':<12}{'frames/win':>11}{'params':>12}{'step ms':>10}{'samples/s':>11}{'peak MiB':>10}")
     for r in rows:
         print(f"{r['policy']:<12}{r['frames_per_window']:>11}{r['params'] / 1e6:>11.2f}M{r['step_ms']:>10.1f}"

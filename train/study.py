@@ -3,7 +3,7 @@
   python train/study.py run studies/cpu.toml --out runs/study-cpu           # a local Ray inside this process
   python train/study.py run studies/paper.toml --out /shared/study --address auto   # join a running Ray cluster
   python train/study.py report runs/study-cpu                               # tables, CSV and charts of what finished
-  python train/study.py keep runs/study-cpu --to results/study-cpu           # what finished, without checkpoints
+  python train/study.py keep runs/study-cpu --to results/study-cpu           # what finished, without checkpoints or datasets
 
 Stages are Ray tasks with the CPUs (and on a cluster with GPUs, the GPU) they use: collect once per task,
 train per (task, policy, seed), a final evaluation of each run's EMA weights. Each stage is the command
@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--num-cpus", type=positive_int, help="CPUs of the local Ray (default: all cores)")
     r.add_argument("--dashboard", action="store_true", help="start the Ray dashboard (local Ray) and print its address")
     r.add_argument("--no-report", action="store_true", help="do not write the report at the end")
-    k = sub.add_parser("keep", help="copy what finished, without checkpoints, into a folder that a later run continues", formatter_class=DefaultsHelpFormatter)
+    k = sub.add_parser("keep", help="copy what finished, without checkpoints or datasets, into a folder that a later run continues", formatter_class=DefaultsHelpFormatter)
     k.add_argument("out", type=input_dir, help="the study's folder (--out of `run`)")
     k.add_argument("--to", type=output_dir, required=True, help="where to copy it (to continue: copy it to a new --out and `run` there)")
     t = sub.add_parser("report", help="Table I, CSV and bar charts from a study's folder", formatter_class=DefaultsHelpFormatter)
@@ -69,7 +69,7 @@ def main() -> int:
         stages = plan_stages(load_study(args.out / "study.toml"), "cpu")
         kept = keep_finished(stages, args.out, args.to)
         size = sum(f.stat().st_size for f in args.to.rglob("*") if f.is_file())
-        print(f"kept {len(kept)} of {len(stages)} stages (their records and small outputs, no checkpoints): "
+        print(f"kept {len(kept)} of {len(stages)} stages (their records and small outputs; no checkpoints or datasets): "
               f"{size / 2**20:.1f} MiB in {args.to}")
         return 0
     if args.address and (args.num_cpus or args.dashboard):

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from stamp_ms.atomic_files import write_json_atomic
+from stamp_ms.data.hdf5_format import content_fingerprint
 from stamp_ms.source_version import source_commit
 from stamp_ms.worker_lifetime import die_with_parent
 from train.study_plan import STAGE_KINDS, Stage, parse_argv, stage_settings
@@ -76,8 +77,8 @@ def outputs_valid(stage: Stage, out: Path) -> bool:
 
 def small_outputs(stage: Stage) -> list[str]:
     """What a finished stage made that the study's numbers need, without checkpoints (paths relative to the study)."""
-    if stage.kind == "collect":
-        return [argv_value(stage, "--out")]
+    if stage.kind == "collect":  # a dataset is made again from the study file: its record keeps its fingerprint
+        return []
     if stage.kind == "train":
         run = argv_value(stage, "--out")
         return [f"{run}/results.json", f"{run}/metrics.jsonl"]
@@ -86,7 +87,8 @@ def small_outputs(stage: Stage) -> list[str]:
 
 def keep_finished(stages: list[Stage], out: Path, to: Path) -> list[Stage]:
     """Copy the study file, and each done stage's record and small outputs, from `out` into `to`: a study folder
-    without checkpoints or logs that a later `run` continues (copy it to a new --out) instead of starting again."""
+    without checkpoints, logs or datasets that a later `run` continues (copy it to a new --out) instead of starting
+    again. The run collects each dataset again; one with the kept fingerprint counts as the same input."""
     import shutil
 
     kept = []
@@ -95,9 +97,13 @@ def keep_finished(stages: list[Stage], out: Path, to: Path) -> list[Stage]:
     for stage in stages:
         if state_on_disk(stage, out)[0] != "done":
             continue
-        for rel in [f"done/{stage.id}.json", *small_outputs(stage)]:
+        for rel in small_outputs(stage):
             (to / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(out / rel, to / rel)
+        rec = read_json(record_path(stage.id, out))
+        if stage.kind == "collect" and "fingerprint" not in rec:  # recorded before fingerprints: add it from the data
+            rec["fingerprint"] = content_fingerprint(out / argv_value(stage, "--out"))
+        write_json_atomic(record_path(stage.id, to), rec)
         kept.append(stage)
     return kept
 
@@ -128,6 +134,21 @@ def stage_env(stage: Stage) -> dict[str, str]:
     return env
 
 
+def finished_record(stage: Stage, out: Path, wall: float, attempts: int) -> dict[str, Any]:
+    """done/<id>.json of a stage that has just finished. A dataset made again with the fingerprint of the one recorded
+    before (a kept study continued elsewhere) keeps that record's finish time, so the stages trained on it stay done."""
+    now = datetime.now().isoformat(timespec="microseconds")
+    rec = {"settings": stage.settings, "argv": list(stage.argv), "command": stage.shell,
+           "inputs": {need: read_json(record_path(need, out)).get("finished") for need in stage.needs},
+           "wall_s": round(wall, 1), "attempts": attempts, "commit": source_commit(), "finished": now}
+    if stage.kind == "collect":
+        rec["fingerprint"] = content_fingerprint(out / argv_value(stage, "--out"))
+        before = read_json(record_path(stage.id, out))
+        if before.get("fingerprint") == rec["fingerprint"] and before.get("finished"):
+            rec.update(finished=before["finished"], made_again=now)
+    return rec
+
+
 def execute(stage: Stage, out: str, attempts: int, *upstream: dict[str, Any]) -> dict[str, Any]:
     """Run `stage` (after the stages it needs, whose results Ray passes in); never raises for a failing program."""
     out = Path(out)
@@ -155,10 +176,7 @@ def execute(stage: Stage, out: str, attempts: int, *upstream: dict[str, Any]) ->
                                 env=stage_env(stage), preexec_fn=partial(die_with_parent, os.getpid())).returncode
         if rc == 0 and outputs_valid(stage, out):
             wall = time.time() - t0
-            inputs = {need: read_json(record_path(need, out)).get("finished") for need in stage.needs}
-            write_json_atomic(record_path(stage.id, out), {
-                "settings": stage.settings, "argv": list(stage.argv), "command": stage.shell, "inputs": inputs,
-                "wall_s": round(wall, 1), "attempts": attempt, "commit": source_commit(), "finished": datetime.now().isoformat(timespec="microseconds")})
+            write_json_atomic(record_path(stage.id, out), finished_record(stage, out, wall, attempt))
             return {**result, "status": "done", "wall_s": wall, "attempts": attempt}
     lines = log.read_text(errors="replace").replace("\r", "\n").splitlines()  # progress bars redraw with \r
     tail = [line for line in lines if line.strip()][-3:]

@@ -213,6 +213,30 @@ def read_info(path: str | os.PathLike) -> DatasetInfo:
     )
 
 
+def content_fingerprint(path: str | os.PathLike) -> str:
+    """A SHA-256 of what a file holds (every demo's arrays and attributes, in demo order, and the split), not of when or
+    by which commit it was written: a collection made again from the same settings and seed has the same fingerprint."""
+    import hashlib
+
+    digest = hashlib.sha256()
+
+    def add(name: str, node: h5py.Group | h5py.Dataset) -> None:
+        digest.update(name.encode())
+        if isinstance(node, h5py.Dataset):
+            arr = np.asarray(node[()])
+            digest.update(f"{arr.dtype.str}{arr.shape}".encode())
+            digest.update(arr.tobytes() if arr.dtype.kind != "O" else repr(arr.tolist()).encode())
+        digest.update(json.dumps({k: decode_attr(v) for k, v in sorted(node.attrs.items())}, sort_keys=True, default=str).encode())
+
+    with open_dataset(path) as f:
+        for key in demo_keys(f):
+            f[f"data/{key}"].visititems(lambda name, node, key=key: add(f"{key}/{name}", node))
+            add(key, f[f"data/{key}"])
+        for split in ("train", "valid"):
+            add(f"mask/{split}", f[f"mask/{split}"])
+    return digest.hexdigest()
+
+
 def split_masks(names: list[str], valid_fraction: float, seed: int) -> tuple[list[str], list[str]]:
     """A deterministic train/valid split of demo names (at least one train demo)."""
     n_valid = min(int(round(valid_fraction * len(names))), max(len(names) - 1, 0))

@@ -19,7 +19,7 @@ from stamp_ms.errors import StampError
 from tests.conftest import REPO
 from train.study_plan import load_study, plan_stages
 from train.study_report import Cell, render, write_report
-from train.study_stages import record_path, state_on_disk
+from train.study_stages import execute, read_json, record_path, state_on_disk
 
 SMOKE = Path(REPO) / "studies" / "cpu-smoke.toml"
 
@@ -252,17 +252,27 @@ def test_report_names_a_missing_cell(finished_study, tmp_path):
 
 @pytest.mark.slow
 def test_a_kept_study_continues_without_its_checkpoints(finished_study, tmp_path):
-    """Issue #23: `keep` copies each done stage's record and small outputs (no checkpoints, no logs); in a new folder
-    every one of those stages is done again, the report is the same, and the unfinished ones are still to run."""
+    """Issue #23: `keep` copies each done stage's record and small outputs (no checkpoints, logs or datasets); in a
+    new folder every trained and evaluated stage is done again and the report is the same. The datasets are
+    collected again, and one with the kept fingerprint (issue #27: the kept study must not fill the device's tree)
+    keeps its record's finish time, so what was trained on it stays done; the unfinished stages are still to run."""
     study, done_out, _ = finished_study
     r = study_cli("keep", done_out, "--to", tmp_path / "kept")
     assert r.returncode == 0 and "kept 10 of 15 stages" in r.stdout, r.stdout + r.stderr
     kept = tmp_path / "kept"
-    assert not list(kept.rglob("*.pt")) and not (kept / "logs").exists()
+    assert not list(kept.rglob("*.pt")) and not list(kept.rglob("*.h5")) and not (kept / "logs").exists()
     out = tmp_path / "again"
     shutil.copytree(kept, out)
-    states = {s.id: state_on_disk(s, out)[0] for s in plan_stages(load_study(out / "study.toml"), "cpu")}
-    assert sum(v == "done" for v in states.values()) == 10 and states["collect-adroit-door"] == "todo"
+    stages = {s.id: s for s in plan_stages(load_study(out / "study.toml"), "cpu")}
+    states = {i: state_on_disk(s, out)[0] for i, s in stages.items()}
+    collects = [i for i in stages if i.startswith("collect-metaworld-")]
+    assert len(collects) == 2 and all(states[i] == "todo" for i in collects) and states["collect-adroit-door"] == "todo"
+    assert sum(v == "done" for v in states.values()) == 8
+    before = read_json(record_path(collects[0], out))
+    assert execute(stages[collects[0]], str(out), 1)["status"] == "done"  # the real collection, made again
+    after = read_json(record_path(collects[0], out))
+    assert after["fingerprint"] == before["fingerprint"] and after["finished"] == before["finished"] and "made_again" in after
+    assert all(state_on_disk(s, out)[0] == "done" for i, s in stages.items() if states[i] == "done")
     easy = lambda o: [line for line in (o / "report" / "table.md").read_text().splitlines() if line.startswith("| MetaWorld Easy |")]
     write_report(out)
     assert easy(out) == easy(done_out) and len(easy(out)) == 6  # 2 policies; 2 tasks x 2 policies

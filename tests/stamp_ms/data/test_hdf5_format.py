@@ -4,7 +4,7 @@ import h5py
 import numpy as np
 import pytest
 
-from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, read_episode, read_info, split_masks, write_dataset
+from stamp_ms.data.hdf5_format import Episode, content_fingerprint, demo_keys, open_dataset, read_episode, read_info, split_masks, write_dataset
 from stamp_ms.errors import DatasetError
 
 
@@ -104,3 +104,22 @@ def test_corrupt_and_foreign_files_are_named(tmp_path):
         f["x"] = 1
     with pytest.raises(DatasetError, match="not a stamp-ms dataset"):
         open_dataset(other)
+
+
+def test_the_fingerprint_names_the_content_not_the_file(tmp_path):
+    """A study keeps a collection's fingerprint instead of its file (#27): the same demos written again (another time,
+    another command) have the same fingerprint; one changed number, attribute or split does not."""
+    eps = lambda: [make_episode(12, seed=i) for i in range(3)]
+    write(tmp_path / "a.h5", eps())
+    write_dataset(tmp_path / "b.h5", eps(), suite="metaworld", task="reach-v3", env_args={"env_name": "reach-v3"},
+                  config={"a": 1}, extra={"camera": {"fovy_deg": 45.0}, "num_points": 16, "command": "another"})
+    assert content_fingerprint(tmp_path / "a.h5") == content_fingerprint(tmp_path / "b.h5")
+    changed = eps()
+    changed[1].actions[3, 0] += 1e-6
+    write(tmp_path / "c.h5", changed)
+    other_attr = eps()
+    other_attr[2].attrs["success"] = False
+    write(tmp_path / "d.h5", other_attr)
+    write(tmp_path / "e.h5", eps(), valid_fraction=0.34)
+    prints = {content_fingerprint(tmp_path / f"{n}.h5") for n in "acde"}
+    assert len(prints) == 4
