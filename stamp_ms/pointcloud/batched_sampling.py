@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 from stamp_ms.errors import PointCloudError
-from stamp_ms.pointcloud.sampling import CropBox
+from stamp_ms.pointcloud.crop_box import CropBox
 
 
 def crop_mask(points: torch.Tensor, box: CropBox) -> torch.Tensor:

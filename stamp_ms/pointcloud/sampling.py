@@ -14,25 +14,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from stamp_ms.errors import PointCloudError
+from stamp_ms.pointcloud.crop_box import CropBox
 
 if TYPE_CHECKING:
     import open3d as o3d
-
-
-@dataclass(frozen=True)
-class CropBox:
-    """Axis-aligned box in world coordinates (metres); points outside are dropped."""
-
-    low: tuple[float, float, float]
-    high: tuple[float, float, float]
-
-    def __post_init__(self) -> None:
-        if len(self.low) != 3 or len(self.high) != 3 or any(lo >= hi for lo, hi in zip(self.low, self.high)):
-            raise ValueError(f"crop box needs 3 lows strictly below 3 highs, got low={self.low} high={self.high}")
-
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        lo, hi = np.asarray(self.low), np.asarray(self.high)
-        return np.all((points >= lo) & (points <= hi), axis=-1)
 
 
 @dataclass

@@ -4,7 +4,16 @@ import h5py
 import numpy as np
 import pytest
 
-from stamp_ms.data.hdf5_format import Episode, content_fingerprint, demo_keys, open_dataset, read_episode, read_info, split_masks, write_dataset
+from stamp_ms.data.hdf5_format import (
+    Episode,
+    content_fingerprint,
+    demo_keys,
+    open_dataset,
+    read_episode,
+    read_info,
+    split_masks,
+    write_dataset,
+)
 from stamp_ms.errors import DatasetError
 
 
