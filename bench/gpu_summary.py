@@ -112,7 +112,7 @@ def render(work: Path, j: dict[str, Any], sections: list[list[str]]) -> str:
     lines += ["", "## Sections", "", "| section | exit | seconds |", "| --- | --- | --- |"]
     lines += [f"| {name} | {rc}{' (timed out)' if rc in ('124', '137') else ''} | {secs} |" for name, rc, secs in sections]
     for name, rc, _ in sections:
-        if rc != "0":
+        if rc != "0" and not rc.startswith("not run"):
             log = work / "logs" / f"{name}.log"
             tail = log.read_text(errors="replace").replace("\r", "\n").splitlines()[-12:] if log.is_file() else ["(no log)"]
             lines += ["", f"### {name}: exit {rc}", "", "```", *tail, "```"]
@@ -133,9 +133,14 @@ def main() -> int:
     tsv = args.work / "sections.tsv"
     sections = [line.split("\t") for line in tsv.read_text().splitlines() if line] if tsv.is_file() else []
     args.out.mkdir(parents=True, exist_ok=True)
-    md = render(args.work, j, sections)
+    write_json_atomic(args.out / "gpu_check.json", {"sections": sections, **j})  # first: the numbers come back whatever follows
+    try:
+        md = render(args.work, j, sections)
+    except Exception:  # a section's JSON of an unexpected shape: the numbers are in gpu_check.json
+        import traceback
+
+        md = f"# GPU check: the table could not be made\n\n```\n{traceback.format_exc()}```\n\nThe numbers are in gpu_check.json.\n"
     (args.out / "summary.md").write_text(md)
-    write_json_atomic(args.out / "gpu_check.json", {"sections": sections, **j})
     print(md)
     return 0
 

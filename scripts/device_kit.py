@@ -192,7 +192,7 @@ def pack(build: Path, kit: Path) -> Path:
     """build/{whl,gl,data} as one xz-compressed tar in `kit` (made under a temporary name, then renamed)."""
     kit.mkdir(parents=True, exist_ok=True)
     out, tmp = kit / "kit.tar.xz", kit / "kit.tar.xz.tmp"
-    run(["tar", "-I", "xz -9 -T2", "-cf", str(tmp), "-C", str(build), "whl", "gl", "data"])
+    run(["tar", "-I", "xz -9 -T2", "-cf", str(tmp), "-C", str(build), *[p for p in ("whl", "gl", "data", "physx") if (build / p).is_dir()]])
     tmp.replace(out)
     return out
 
@@ -204,6 +204,10 @@ def main() -> int:
     p.add_argument("--python-version", default="3.12", help="the lent machine's Python (3.11 for the rehearsal here)")
     p.add_argument("--wheels-only", action="store_true", help="make whl/ only; gl/ and data/ are in --build already")
     p.add_argument("--no-verify", action="store_true", help="skip running the checked tasks from the slim wheels")
+    p.add_argument("--physx-gpu", type=Path, metavar="ZIP", help="SAPIEN's PhysX GPU library, linux-so.zip of "
+                   "github.com/sapien-sim/physx-precompiled/releases/<sapien.physx.version()>: SAPIEN downloads it on first "
+                   "use of the GPU simulation; the lent machine cannot, and PyPI does not have it. Without it the check "
+                   "leaves out the GPU-simulation sections")
     args = p.parse_args()
     whl = args.build / "whl"
     shutil.rmtree(whl, ignore_errors=True)
@@ -214,6 +218,10 @@ def main() -> int:
     if not args.wheels_only:
         download_gl(args.build / "gl")
         make_data(args.build / "data")
+    if args.physx_gpu:
+        with zipfile.ZipFile(args.physx_gpu) as z:
+            (args.build / "physx").mkdir(exist_ok=True)
+            (args.build / "physx" / "libPhysXGpu_64.so").write_bytes(z.read("libPhysXGpu_64.so"))
     for part in sorted(q for q in args.build.iterdir() if q.is_dir()):
         print(f"  {part.name}/: {folder_mib(part):.1f} MiB uncompressed, {len(list(part.iterdir()))} files")
     packed = pack(args.build, args.kit)

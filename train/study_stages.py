@@ -101,7 +101,7 @@ def keep_finished(stages: list[Stage], out: Path, to: Path) -> list[Stage]:
             (to / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(out / rel, to / rel)
         rec = read_json(record_path(stage.id, out))
-        if stage.kind == "collect" and "fingerprint" not in rec:  # recorded before fingerprints: add it from the data
+        if stage.kind == "collect" and (out / argv_value(stage, "--out")).is_file():  # the data's own, also for old records
             rec["fingerprint"] = content_fingerprint(out / argv_value(stage, "--out"))
         write_json_atomic(record_path(stage.id, to), rec)
         kept.append(stage)
@@ -146,6 +146,8 @@ def finished_record(stage: Stage, out: Path, wall: float, attempts: int) -> dict
         before = read_json(record_path(stage.id, out))
         if before.get("fingerprint") == rec["fingerprint"] and before.get("finished"):
             rec.update(finished=before["finished"], made_again=now)
+        elif before.get("fingerprint"):
+            rec["previous_fingerprint"] = before["fingerprint"]
     return rec
 
 
@@ -176,7 +178,12 @@ def execute(stage: Stage, out: str, attempts: int, *upstream: dict[str, Any]) ->
                                 env=stage_env(stage), preexec_fn=partial(die_with_parent, os.getpid())).returncode
         if rc == 0 and outputs_valid(stage, out):
             wall = time.time() - t0
-            write_json_atomic(record_path(stage.id, out), finished_record(stage, out, wall, attempt))
+            rec = finished_record(stage, out, wall, attempt)
+            write_json_atomic(record_path(stage.id, out), rec)
+            if "previous_fingerprint" in rec:  # what was trained on the kept dataset is "changed" from the next run on
+                return {**result, "status": "failed", "log": str(log), "log_tail": [],
+                        "reason": "made again, it holds other data than the dataset the kept stages were trained on "
+                                  "(another fingerprint); the stages that read it are refused from now on"}
             return {**result, "status": "done", "wall_s": wall, "attempts": attempt}
     lines = log.read_text(errors="replace").replace("\r", "\n").splitlines()  # progress bars redraw with \r
     tail = [line for line in lines if line.strip()][-3:]

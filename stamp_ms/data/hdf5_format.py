@@ -214,8 +214,9 @@ def read_info(path: str | os.PathLike) -> DatasetInfo:
 
 
 def content_fingerprint(path: str | os.PathLike) -> str:
-    """A SHA-256 of what a file holds (every demo's arrays and attributes, in demo order, and the split), not of when or
-    by which commit it was written: a collection made again from the same settings and seed has the same fingerprint."""
+    """A SHA-256 of what a file holds (its settings, every demo's arrays and attributes in demo order, the split), not of
+    when, by which command or with which packages it was written: a collection made again from the same settings and
+    seed has the same fingerprint."""
     import hashlib
 
     digest = hashlib.sha256()
@@ -229,6 +230,8 @@ def content_fingerprint(path: str | os.PathLike) -> str:
         digest.update(json.dumps({k: decode_attr(v) for k, v in sorted(node.attrs.items())}, sort_keys=True, default=str).encode())
 
     with open_dataset(path) as f:
+        settings = {k: v for k, v in f["data"].attrs.items() if k not in ("created", "command", "package_versions")}
+        digest.update(json.dumps({k: decode_attr(v) for k, v in sorted(settings.items())}, sort_keys=True, default=str).encode())
         for key in demo_keys(f):
             f[f"data/{key}"].visititems(lambda name, node, key=key: add(f"{key}/{name}", node))
             add(key, f[f"data/{key}"])

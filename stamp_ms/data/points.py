@@ -31,7 +31,7 @@ def subset_index_torch(clouds: np.ndarray, k: int) -> np.ndarray:
     from stamp_ms.pointcloud.batched_sampling import batched_farthest_point_sample
 
     pts = torch.as_tensor(clouds, device="cuda" if torch.cuda.is_available() else "cpu")
-    idx, _ = batched_farthest_point_sample(pts, torch.ones(pts.shape[:2], dtype=torch.bool, device=pts.device), k)
+    idx, _ = batched_farthest_point_sample(pts, torch.ones(pts.shape[:2], dtype=torch.bool, device=pts.device), k, torch.float64)
     return idx.cpu().numpy().astype(np.int32)
 
 

@@ -23,12 +23,14 @@ def crop_mask(points: torch.Tensor, box: CropBox) -> torch.Tensor:
     return ((points >= lo) & (points <= hi)).all(dim=-1)
 
 
-def batched_farthest_point_sample(points: torch.Tensor, keep: torch.Tensor, num_points: int) -> tuple[torch.Tensor, torch.Tensor]:
+def batched_farthest_point_sample(points: torch.Tensor, keep: torch.Tensor, num_points: int,
+                                  dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
     """FPS of the kept points of every row to exactly `num_points`.
 
     points (B, P, 3), keep (B, P) bool -> indices (B, N) into P, num_padded (B,); gather with
     `points.gather(1, indices[..., None].expand(-1, -1, 3))`.
-    A row with no kept point is an error (its crop is empty), as in `make_cloud`.
+    A row with no kept point is an error (its crop is empty), as in `make_cloud`. Distances are in `dtype`: float32
+    on the GPU path (a near-tie may break otherwise than Open3D's float64), float64 where it stands in for Open3D.
     """
     if points.ndim != 3 or keep.shape != points.shape[:2]:
         raise ValueError(f"points must be (B, P, 3) and keep (B, P); got {tuple(points.shape)} and {tuple(keep.shape)}")
@@ -48,8 +50,8 @@ def batched_farthest_point_sample(points: torch.Tensor, keep: torch.Tensor, num_
     if bool((count <= num_points).all()):
         return repeated, (num_points - count).clamp(min=0)
     # greedy FPS: start at the first kept point; dropped points get distance -1 so argmax never picks them
-    pts = points.float()
-    dist = torch.where(keep, torch.full((B, P), float("inf"), device=device), torch.full((B, P), -1.0, device=device))
+    pts = points.to(dtype)
+    dist = torch.where(keep, torch.full((B, P), float("inf"), dtype=dtype, device=device), torch.full((B, P), -1.0, dtype=dtype, device=device))
     chosen = torch.empty(B, num_points, dtype=torch.long, device=device)
     chosen[:, 0] = order[:, 0]
     for k in range(1, num_points):

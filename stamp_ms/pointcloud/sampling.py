@@ -72,8 +72,8 @@ def fps_indices_torch(points: np.ndarray, num_points: int) -> np.ndarray:
 
     from stamp_ms.pointcloud.batched_sampling import batched_farthest_point_sample
 
-    t = torch.as_tensor(np.ascontiguousarray(points, dtype=np.float32))[None]
-    return batched_farthest_point_sample(t, torch.ones(t.shape[:2], dtype=torch.bool), num_points)[0][0].numpy()
+    t = torch.as_tensor(np.ascontiguousarray(points, dtype=np.float64))[None]
+    return batched_farthest_point_sample(t, torch.ones(t.shape[:2], dtype=torch.bool), num_points, torch.float64)[0][0].numpy()
 
 
 def _open3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:

@@ -117,7 +117,7 @@ def test_corrupt_and_foreign_files_are_named(tmp_path):
 
 def test_the_fingerprint_names_the_content_not_the_file(tmp_path):
     """A study keeps a collection's fingerprint instead of its file (#27): the same demos written again (another time,
-    another command) have the same fingerprint; one changed number, attribute or split does not."""
+    another command) have the same fingerprint; one changed number, attribute, setting or split does not."""
     eps = lambda: [make_episode(12, seed=i) for i in range(3)]
     write(tmp_path / "a.h5", eps())
     write_dataset(tmp_path / "b.h5", eps(), suite="metaworld", task="reach-v3", env_args={"env_name": "reach-v3"},
@@ -130,5 +130,7 @@ def test_the_fingerprint_names_the_content_not_the_file(tmp_path):
     other_attr[2].attrs["success"] = False
     write(tmp_path / "d.h5", other_attr)
     write(tmp_path / "e.h5", eps(), valid_fraction=0.34)
-    prints = {content_fingerprint(tmp_path / f"{n}.h5") for n in "acde"}
-    assert len(prints) == 4
+    write_dataset(tmp_path / "f.h5", eps(), suite="metaworld", task="reach-v3", env_args={"env_name": "reach-v3"},
+                  config={"a": 2}, extra={"camera": {"fovy_deg": 45.0}, "num_points": 16})
+    prints = {content_fingerprint(tmp_path / f"{n}.h5") for n in "acdef"}
+    assert len(prints) == 5
