@@ -14,12 +14,13 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 REHEARSAL=0
 [ "${1:-}" = "--rehearsal" ] && REHEARSAL=1
+START=$(date +%s)
 OUT_DIR=${OUT:-runs/gpu_check}
 WORK=${GPU_CHECK_WORK:-/tmp/gpu_check}      # unpacked kit, installed packages, the sections' JSON and logs
 KIT=${KIT:-.kit/kit.tar.xz}
 PY=${PYTHON:-python3}
-DEADLINE_S=${DEADLINE_S:-450}
-START=$(date +%s)
+DEADLINE_S=${DEADLINE_S:-$(( REHEARSAL ? 1500 : 450 ))}  # the rehearsal's CPU is slower: longer limits
+LIMIT_SCALE=$(( REHEARSAL ? 4 : 1 ))
 mkdir -p "$OUT_DIR"
 rm -rf "$WORK" && mkdir -p "$WORK/kit" "$WORK/site" "$WORK/json" "$WORK/logs"
 : >"$WORK/sections.tsv"
@@ -43,7 +44,7 @@ skip() {
 
 # section NAME TIMEOUT_S COMMAND...: run under `timeout`, capped by what is left of DEADLINE_S; log and record it
 section() {
-  local name=$1 limit=$2 left t0 rc
+  local name=$1 limit=$(( $2 * LIMIT_SCALE )) left t0 rc
   shift 2
   left=$(( DEADLINE_S - ($(date +%s) - START) ))
   if [ "$left" -lt 10 ]; then
