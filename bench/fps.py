@@ -24,6 +24,7 @@ from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_file, positive_int, run_main
 from stamp_ms.pointcloud import CropBox, make_cloud
 from stamp_ms.pointcloud.batched_sampling import batched_farthest_point_sample, coverage, crop_mask
+from stamp_ms.pointcloud.sampling import open3d_installed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,21 +60,13 @@ def check_reference(path: str, dev: torch.device) -> dict:
     return {"reference": str(path), "clouds": len(same), "identical_to_open3d": sum(same)}
 
 
-def open3d_available() -> bool:
-    try:
-        import open3d  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def main() -> int:
     args = build_parser().parse_args()
     if args.write_reference:
         write_reference(args.write_reference)
         return 0
     dev = torch.device(args.device)
-    with_open3d = open3d_available()
+    with_open3d = open3d_installed()
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     box = CropBox((-9.0,) * 3, (9.0,) * 3)
     rows = []

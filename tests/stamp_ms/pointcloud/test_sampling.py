@@ -69,4 +69,4 @@ def test_without_open3d_the_torch_sampler_picks_the_same_points():
 
     grid = np.stack(np.meshgrid(*[np.linspace(-0.3, 0.3, 14)] * 3), -1).reshape(-1, 3)  # a lattice: ties everywhere
     for pts in (np.random.default_rng(0).normal(size=(3000, 3)).astype(np.float32), grid.astype(np.float32), grid):
-        np.testing.assert_array_equal(fps_indices_torch(pts, 256), fps_indices_open3d(pts, 256))
+        np.testing.assert_array_equal(fps_indices_torch(pts[None], 256)[0], fps_indices_open3d(pts, 256))
