@@ -34,7 +34,6 @@ else
   PRESETS="paper small"; LAT_BATCH="1 8 64 256"; CALLS=50; TRAIN_BATCH=128; TRAIN_STRETCH=16; TRAIN_STEPS=20
   RUN_STEPS=200
 fi
-EVAL_LIMIT=(--max-steps 30)  # an arm flung out of the camera's view empties the crop and ends an evaluation (docs/device.md)
 
 # skip NAME WHY: a section that is not run, recorded as such
 skip() {
@@ -138,12 +137,12 @@ section train_resume 75 run_and_resume
 # that checkpoint in the GPU simulation, then in worker processes on the same seeds (episode agreement)
 if [ $GPU_SIM = 1 ]; then
   section eval_gpu 90 "$PY" train/eval.py --ckpt "$WORK/run/latest.pt" --episodes $EPISODES --num-envs $ENVS --sim gpu \
-    --device $DEV --seed 0 "${EVAL_LIMIT[@]}" --quiet --json "$WORK/json/eval_gpu.json"
+    --device $DEV --seed 0 --quiet --json "$WORK/json/eval_gpu.json"
 else
   skip eval_gpu "$NO_PHYSX"
 fi
 section eval_cpu 90 "$PY" train/eval.py --ckpt "$WORK/run/latest.pt" --episodes $(( EPISODES < 16 ? EPISODES : 16 )) \
-  --num-envs $(( ENVS < 8 ? ENVS : 8 )) --sim workers --device $DEV --seed 0 "${EVAL_LIMIT[@]}" --quiet --json "$WORK/json/eval_cpu.json"
+  --num-envs $(( ENVS < 8 ? ENVS : 8 )) --sim workers --device $DEV --seed 0 --quiet --json "$WORK/json/eval_cpu.json"
 # ManiSkill: worker processes, and the GPU simulation of SCENES scenes with clouds, with and without the policy
 IN_PROCESS=(--in-process-backend $BACKEND)
 [ $GPU_SIM = 1 ] || { IN_PROCESS=(); echo "== maniskill: worker rows only, $NO_PHYSX"; }

@@ -107,7 +107,8 @@ def render(work: Path, j: dict[str, Any], sections: list[list[str]]) -> str:
     for name in ("eval_gpu", "eval_cpu"):
         e = j.get(name)
         if e:
-            lines.append(f"\n{name}: {e.get('backend', '-')}, {e['successes']}/{e['episodes']} successes, mean length "
+            lines.append(f"\n{name}: {e.get('backend', '-')}, {e['successes']}/{e['episodes']} successes, "
+                         f"{e.get('cloud_lost_episodes', '-')} ended by an empty cloud, mean length "
                          f"{e['mean_episode_length']:.1f}, {e['env_steps_per_s']:.1f} env-steps/s, plan call median {e['latency_ms']['median']:.2f} ms")
     lines += ["", "## Sections", "", "| section | exit | seconds |", "| --- | --- | --- |"]
     lines += [f"| {name} | {rc}{' (timed out)' if rc in ('124', '137') else ''} | {secs} |" for name, rc, secs in sections]

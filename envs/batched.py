@@ -36,6 +36,8 @@ class BatchStep:
     reward: torch.Tensor  # (E,) float
     success: torch.Tensor  # (E,) bool: the task's success flag after this step
     done: torch.Tensor  # (E,) bool: the episode reached its step limit
+    cloud_lost: torch.Tensor  # (E,) bool: the crop held no point after this step (the scene left the camera's view):
+    # the episode cannot go on and ends as a failure; its row of `obs` is not a cloud
 
 
 class WorkerLost(StampError):

@@ -24,8 +24,8 @@ from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 from envs.batched import BatchedEnv, BatchStep, EpisodeStart
 from envs.env_spec import RolloutSpec
 from envs.maniskill_env import ManiSkillEnv, env_kwargs
-from envs.maniskill_wrapper import PointCloudWrapper
-from stamp_ms.errors import StampError
+from envs.maniskill_wrapper import PointCloudWrapper, cloud_empty
+from stamp_ms.errors import EmptyCloudError, StampError
 from stamp_ms.pointcloud import CropBox
 
 
@@ -66,6 +66,11 @@ class ManiSkillBatchedEnv(BatchedEnv):
         if not self.partial_reset and len(env_ids) != self.num_envs:
             raise StampError(f"{self.spec.task} rebuilds its scene on reset: reset all {self.num_envs} envs together")
         obs, _ = self.vec.reset(options={"env_idx": idx, "reset_to_env_states": {"env_states": torch.as_tensor(states, device=self.device)}})
+        empty = cloud_empty(obs, self.wrapper.num_points)[idx]
+        if bool(empty.any()):
+            seeds = [s.seed for s, e in zip(starts, empty.tolist()) if e]
+            raise EmptyCloudError(f"the first cloud of episode seed(s) {seeds} is empty: the crop box holds no point at the "
+                                  "start. Check the camera and the crop box (--crop-low/--crop-high) of the dataset.")
         self._t[idx] = 0
         return obs
 
@@ -74,7 +79,7 @@ class ManiSkillBatchedEnv(BatchedEnv):
         self._t += 1
         success = info["success"] if "success" in info else torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         return BatchStep(obs, torch.as_tensor(reward, device=self.device).float().reshape(-1), success.bool().reshape(-1),
-                         self._t >= self.spec.max_steps)
+                         self._t >= self.spec.max_steps, cloud_empty(obs, self.wrapper.num_points))
 
     def render_rgb(self, env_ids: Sequence[int]) -> list[np.ndarray]:
         o = self.spec.obs

@@ -8,6 +8,9 @@ the ground out by segmentation, the crop box, then farthest-point sampling, here
 (`stamp_ms.pointcloud.batched_sampling`) so that hundreds of GPU envs never leave the device. The
 samples equal Open3D's for the same input up to float32 ties (tested). `agent_pos` is qpos, qvel
 and the TCP pose, as in our datasets, so a policy trained on them reads this wrapper's output.
+An env whose crop holds no point (an object knocked out of the camera's view) gets a zero cloud and
+`num_padded` == N, which a cloud with any point never has: its episode cannot go on, one bad scene of
+many does not stop the others (`cloud_empty`).
 """
 
 from __future__ import annotations
@@ -21,6 +24,11 @@ import torch
 from envs.maniskill_env import MANISKILL_CROP_HIGH, MANISKILL_CROP_LOW, agent_state, foreground, segment_groups
 from stamp_ms.pointcloud import CropBox
 from stamp_ms.pointcloud.batched_sampling import batched_farthest_point_sample, crop_mask
+
+
+def cloud_empty(obs: dict[str, torch.Tensor], num_points: int) -> torch.Tensor:
+    """(E,) bool: the envs whose crop held no point in this observation (their cloud is zeros)."""
+    return obs["num_padded"] >= num_points
 
 
 class PointCloudWrapper(gym.ObservationWrapper):
@@ -52,9 +60,10 @@ class PointCloudWrapper(gym.ObservationWrapper):
         pc = raw["pointcloud"]
         xyz = pc["xyzw"][..., :3]
         keep = foreground(pc, self._background) & crop_mask(xyz, self.box)
-        idx, padded = batched_farthest_point_sample(xyz, keep, self.num_points)
-        return {"point_cloud": xyz.gather(1, idx[..., None].expand(-1, -1, 3)).float(),
-                "agent_pos": agent_state(raw, self.env.unwrapped), "num_padded": padded}
+        idx, padded = batched_farthest_point_sample(xyz, keep, self.num_points, allow_empty=True)
+        cloud = xyz.gather(1, idx[..., None].expand(-1, -1, 3)).float()
+        cloud = torch.where(cloud_empty({"num_padded": padded}, self.num_points)[:, None, None], 0.0, cloud)
+        return {"point_cloud": cloud, "agent_pos": agent_state(raw, self.env.unwrapped), "num_padded": padded}
 
     def camera_rgb(self, env_ids: Any, width: int, height: int) -> torch.Tensor:
         """(len(env_ids), H, W, 3) uint8: the (single) camera's colour image behind the last cloud."""

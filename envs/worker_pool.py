@@ -23,7 +23,7 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 from envs.batched import BatchedEnv, BatchStep, EpisodeStart, WorkerLost
 from envs.env_spec import RolloutSpec
 from envs.registry import make_env
-from stamp_ms.errors import StampError
+from stamp_ms.errors import EmptyCloudError, StampError
 from stamp_ms.worker_lifetime import children_ignore_interrupts
 
 
@@ -37,6 +37,9 @@ class PointCloudGymEnv(gym.Env):
     to run). With `record_rgb` set, `info["rgb"]` carries the camera image.
     A `start_state` set before a reset (a simulator state, as `get_sim_state`
     returns) is where that episode starts instead; the reset consumes it.
+    A step whose crop holds no point (the scene left the camera's view) ends
+    the episode as a failure with `info["cloud_lost"]`, returning the last
+    cloud; an empty first cloud stays an error (the settings are wrong).
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -83,7 +86,12 @@ class PointCloudGymEnv(gym.Env):
     def step(self, action: np.ndarray):
         if self._ended:
             return self._last, 0.0, False, True, {"success": False, "step": self._t, "idle": True}
-        result = self.env.step(np.clip(action, self.env.action_low, self.env.action_high))
+        try:
+            result = self.env.step(np.clip(action, self.env.action_low, self.env.action_high))
+        except EmptyCloudError:
+            self._t += 1
+            self._ended = True
+            return self._last, 0.0, False, True, {"success": False, "step": self._t, "cloud_lost": True}
         self._t += 1
         self._ended = self._t >= self.spec.max_steps
         return self._obs(result.obs), result.reward, False, self._ended, self._info(result.success)
@@ -205,8 +213,10 @@ class WorkerPoolEnv(BatchedEnv):
         except _LOST as e:
             raise WorkerLost(f"a worker was lost while stepping ({type(e).__name__}: {e or 'no answer'})") from e
         self._keep_rgb(info)
+        lost = np.asarray(info.get("cloud_lost", np.zeros(self.num_envs)), dtype=bool) & np.asarray(info.get("_cloud_lost", True))
         return BatchStep(self._tensors(obs), torch.as_tensor(reward, dtype=torch.float32),
-                         torch.as_tensor(np.asarray(info["success"], dtype=bool)), torch.as_tensor(truncated, dtype=torch.bool))
+                         torch.as_tensor(np.asarray(info["success"], dtype=bool)), torch.as_tensor(truncated, dtype=torch.bool),
+                         torch.as_tensor(lost))
 
     def render_rgb(self, env_ids: Sequence[int]) -> list[np.ndarray]:
         return [self._rgb[e] for e in env_ids]

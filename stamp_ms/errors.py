@@ -13,5 +13,10 @@ class PointCloudError(StampError):
     """A cloud that must not be stored or fed to a policy (empty, NaN, ...)."""
 
 
+class EmptyCloudError(PointCloudError):
+    """The crop box holds no point. In collection the settings are wrong; in an evaluation episode the scene can
+    also have left the camera's view (an object knocked away), which ends that episode, not the evaluation."""
+
+
 class DatasetError(StampError):
     """A dataset file that is missing, corrupt, or made with other settings."""

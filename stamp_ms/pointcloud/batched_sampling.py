@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-from stamp_ms.errors import PointCloudError
+from stamp_ms.errors import EmptyCloudError
 from stamp_ms.pointcloud.crop_box import CropBox
 
 
@@ -24,20 +24,21 @@ def crop_mask(points: torch.Tensor, box: CropBox) -> torch.Tensor:
 
 
 def batched_farthest_point_sample(points: torch.Tensor, keep: torch.Tensor, num_points: int,
-                                  dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+                                  dtype: torch.dtype = torch.float32, allow_empty: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """FPS of the kept points of every row to exactly `num_points`.
 
     points (B, P, 3), keep (B, P) bool -> indices (B, N) into P, num_padded (B,); gather with
     `points.gather(1, indices[..., None].expand(-1, -1, 3))`.
-    A row with no kept point is an error (its crop is empty), as in `make_cloud`. Distances are in `dtype`: float32
+    A row with no kept point is an error (its crop is empty), as in `make_cloud`; with `allow_empty` it gets index 0
+    repeated and num_padded == num_points, the one value a row with any kept point never has. Distances are in `dtype`: float32
     on the GPU path (a near-tie may break otherwise than Open3D's float64), float64 where it stands in for Open3D.
     """
     if points.ndim != 3 or keep.shape != points.shape[:2]:
         raise ValueError(f"points must be (B, P, 3) and keep (B, P); got {tuple(points.shape)} and {tuple(keep.shape)}")
     count = keep.sum(dim=1)  # (B,)
-    if bool((count == 0).any()):
+    if not allow_empty and bool((count == 0).any()):
         rows = torch.nonzero(count == 0).flatten().tolist()
-        raise PointCloudError(f"the point cloud of env(s) {rows} is empty after cropping: the crop box holds no points. "
+        raise EmptyCloudError(f"the point cloud of env(s) {rows} is empty after cropping: the crop box holds no points. "
                               "Check the camera and widen the crop box (--crop-low/--crop-high).")
     B, P, _ = points.shape
     device = points.device

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stamp_ms.errors import PointCloudError
+from stamp_ms.errors import EmptyCloudError, PointCloudError
 from stamp_ms.pointcloud.crop_box import CropBox
 
 if TYPE_CHECKING:
@@ -43,7 +43,7 @@ def farthest_point_sample(points: np.ndarray, num_points: int, rgb: np.ndarray |
     """
     n_in = len(points)
     if n_in == 0:
-        raise PointCloudError(
+        raise EmptyCloudError(
             "the point cloud is empty after cropping: the crop box holds no points. "
             "Check the camera name and widen the crop box (--crop-low/--crop-high)."
         )

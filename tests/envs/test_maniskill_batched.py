@@ -17,7 +17,8 @@ from envs.batched import EpisodeStart
 from envs.env_spec import RolloutSpec
 from envs.maniskill_batched import ManiSkillBatchedEnv
 from envs.maniskill_wrapper import PointCloudWrapper
-from stamp_ms.errors import StampError
+from stamp_ms.errors import EmptyCloudError, StampError
+from stamp_ms.pointcloud import CropBox
 from tests.conftest import REPO
 
 TASK = "PickCube-v1"
@@ -53,6 +54,23 @@ def test_steps_run_to_the_limit_with_tensors(envs):
     (rgb,) = batched.render_rgb([0])
     assert rgb.shape == (SPEC.obs.height, SPEC.obs.width, 3) and rgb.dtype == np.uint8
     assert batched.partial_reset and "physx_cpu" in batched.description
+
+
+def test_a_crop_that_empties_mid_episode_flags_the_env_and_an_empty_start_is_an_error(envs):
+    batched, single = envs
+    box = batched.wrapper.box
+    batched.reset([0], [EpisodeStart(0, 5)])
+    out = batched.step(torch.zeros(1, single.action_dim))
+    assert out.cloud_lost.tolist() == [False]
+    try:
+        batched.wrapper.box = CropBox((5.0, 5.0, 5.0), (6.0, 6.0, 6.0))  # the scene has left this box
+        out = batched.step(torch.zeros(1, single.action_dim))
+        assert out.cloud_lost.tolist() == [True] and out.obs["num_padded"].tolist() == [SPEC.obs.num_points]
+        assert not out.obs["point_cloud"].any()  # a zero cloud, not points from outside the box
+        with pytest.raises(EmptyCloudError, match=r"episode seed\(s\) \[6\] is empty.*crop box"):
+            batched.reset([0], [EpisodeStart(0, 6)])
+    finally:
+        batched.wrapper.box = box
 
 
 def test_cpu_simulation_holds_one_scene_per_process():

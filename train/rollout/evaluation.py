@@ -119,6 +119,9 @@ def format_table(summary: dict[str, Any], title: str) -> str:
                                             f"{lat['calls']} calls, {lat['mean_batch']:.2f} envs per call"),
             ("frame-only call (no new chunk)", f"median {lat['observe_only_median']:.2f} ms"),
             ("throughput", f"{summary['env_steps_per_s']:.1f} env steps/s with {summary['num_envs']} envs, {summary['wall_s']:.1f} s")]
+    if summary.get("cloud_lost_episodes"):
+        rows.append(("ended by an empty cloud", f"{summary['cloud_lost_episodes']} episode(s): the crop held no point (the scene "
+                                                "left the camera's view), counted as failures at that step"))
     if summary.get("worker_restarts"):
         rows.append(("lost workers", f"{summary['worker_restarts']} restarted; their episodes ran again from their seeds"))
     width = max(len(k) for k, _ in rows)

@@ -5,7 +5,9 @@ seed, whichever environment runs it, so the results of one seed list do not
 depend on `num_envs`. Free environments take the next episode (all together
 in waves where the env cannot reset a subset); an episode ends at its first
 success with `stop_on_success` (MetaWorld's rule), else at its step limit
-(ManiSkill's: `success_at_end` then means something). A lost worker is
+(ManiSkill's: `success_at_end` then means something), or when its crop
+holds no point any more (`cloud_lost`: an object knocked out of the camera's
+view; the episode fails, the evaluation goes on). A lost worker is
 restarted and the episodes it was running are rerun from their seeds; after
 `max_restarts` losses of one episode the evaluation stops with
 `EvaluationAborted`, which carries every finished episode.
@@ -37,6 +39,7 @@ class EpisodeResult:
     success_step: int | None = None  # first step whose success flag was true
     episode_return: float = 0.0
     attempts: int = 1  # 2+ when a lost worker made it run again
+    cloud_lost: bool = False  # ended early because its crop held no point: a failure at its last step
     actions: list[np.ndarray] = field(default_factory=list, repr=False)
 
 
@@ -87,6 +90,7 @@ class EvalResult:
             "num_envs": self.num_envs,
             "backend": self.backend,
             "worker_restarts": self.restarts,
+            "cloud_lost_episodes": int(sum(e.cloud_lost for e in eps)),
             "env_steps": steps,
             "wall_s": self.wall_s,
             "env_steps_per_s": steps / self.wall_s if self.wall_s else 0.0,
@@ -130,8 +134,8 @@ class EnvSlots:
             for k, e in enumerate(active):
                 self.actions[e].append(acts[k].cpu().numpy().copy())
 
-    def write(self, e: int, result: EpisodeResult, success_at_end: bool) -> None:
-        result.success, result.success_at_end = bool(self.once[e]), success_at_end
+    def write(self, e: int, result: EpisodeResult, success_at_end: bool, cloud_lost: bool) -> None:
+        result.success, result.success_at_end, result.cloud_lost = bool(self.once[e]), success_at_end and not cloud_lost, cloud_lost
         result.length, result.episode_return = int(self.length[e]), float(self.ret[e])
         result.success_step = int(self.first_step[e]) if self.once[e] else None
         result.actions = self.actions[e]
@@ -183,9 +187,9 @@ class EpisodeQueue:
         self.keep(np.asarray(envs), new_obs)
         return new_obs
 
-    def finish(self, ended: np.ndarray, success: np.ndarray) -> None:
+    def finish(self, ended: np.ndarray, success: np.ndarray, lost: np.ndarray) -> None:
         for e in ended:
-            self.slots.write(int(e), self.results[self.slots.episode[e]], bool(success[e]))
+            self.slots.write(int(e), self.results[self.slots.episode[e]], bool(success[e]), bool(lost[e]))
             self.finished.append(int(self.slots.episode[e]))
         self.bar.update(len(ended))
         self.bar.set_postfix(success=f"{np.mean([self.results[j].success for j in self.finished]):.2f}")
@@ -240,12 +244,13 @@ def run_episodes(env: BatchedEnv, agent: PolicyAgent, seeds: Sequence[int], stop
             obs, to_start = None, list(range(n))
             continue
         obs = out.obs
-        reward, success, limit = (x.cpu().numpy() for x in (out.reward, out.success, out.done))
+        reward, success, limit, lost = (x.cpu().numpy() for x in (out.reward, out.success, out.done, out.cloud_lost))
+        success, reward = success & ~lost, np.where(lost, 0.0, reward)  # a step without a cloud fails on every backend
         slots.add_step(active, reward, success, acts if keep_actions else None)
-        queue.keep(active, obs)
-        ended = active[(slots.once[active] & stop_on_success) | limit[active]]
+        queue.keep(active[~lost[active]], obs)
+        ended = active[(slots.once[active] & stop_on_success) | limit[active] | lost[active]]
         if len(ended):
-            queue.finish(ended, success)
+            queue.finish(ended, success, lost)
             if env.partial_reset:
                 to_start = [int(e) for e in ended]
             else:
