@@ -6,7 +6,9 @@ evaluated on exactly what it was trained on.
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 from envs.base import ObsConfig
@@ -36,6 +38,19 @@ class RolloutSpec:
         except StampError as e:
             raise StampError(f"{source} was trained on suite {spec.suite!r}, which this install cannot run: {e}") from e
         return spec
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike) -> "RolloutSpec":
+        """The environment a dataset (`.h5`) was collected in, or a checkpoint (`.pt`) was trained for."""
+        if Path(path).suffix == ".pt":
+            from stamp_ms.checkpoint import load_checkpoint  # imports the models: only for a checkpoint
+
+            config = (load_checkpoint(path).get("dataset") or {}).get("config") or {}
+        else:
+            from stamp_ms.data import read_info
+
+            config = read_info(path).config
+        return cls.from_collect_config(config, str(path))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -3,10 +3,13 @@
     env = PointCloudWrapper(gym.make("PickCube-v1", obs_mode="pointcloud", num_envs=256, sim_backend="physx_cuda"), num_points=1024)
     obs, _ = env.reset(seed=0)   # obs["point_cloud"] (256, 1024, 3), obs["agent_pos"] (256, 25): tensors on the sim device
 
+    env = PointCloudWrapper.from_dataset("pick_cube.h5", num_envs=256)   # or a checkpoint: what the policy was trained on
+
 The filtering is the ManiSkill adapter's (envs/maniskill_env.py): invalid pixels out, the table and
 the ground out by segmentation, the crop box, then farthest-point sampling, here batched in torch
-(`stamp_ms.pointcloud.batched_sampling`) so that hundreds of GPU envs never leave the device. The
-samples equal Open3D's for the same input up to float32 ties (tested). `agent_pos` is qpos, qvel
+(`stamp_ms.pointcloud.batched_sampling`) so that hundreds of GPU envs never leave the device; on the CPU,
+where Open3D is installed, row by row with Open3D as collection samples. So a CPU wrapper made
+`from_dataset` gives the file's clouds exactly, and the GPU's equal them up to float32 ties (tested). `agent_pos` is qpos, qvel
 and the TCP pose, as in our datasets, so a policy trained on them reads this wrapper's output.
 An env whose crop holds no point (an object knocked out of the camera's view) gets a zero cloud and
 `num_padded` == N, which a cloud with any point never has: its episode cannot go on, one bad scene of
@@ -15,20 +18,48 @@ many does not stop the others (`cloud_empty`).
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from envs.maniskill_env import MANISKILL_CROP_HIGH, MANISKILL_CROP_LOW, agent_state, foreground, segment_groups
-from stamp_ms.pointcloud import CropBox
+from envs.env_spec import RolloutSpec
+from envs.maniskill_env import (
+    MANISKILL_CROP_HIGH,
+    MANISKILL_CROP_LOW,
+    ManiSkillEnv,
+    agent_state,
+    env_kwargs,
+    foreground,
+    segment_groups,
+)
+from stamp_ms.errors import StampError
+from stamp_ms.pointcloud import CropBox, farthest_point_sample
 from stamp_ms.pointcloud.batched_sampling import batched_farthest_point_sample, crop_mask
+from stamp_ms.pointcloud.sampling import open3d_installed
 
 
 def cloud_empty(obs: dict[str, torch.Tensor], num_points: int) -> torch.Tensor:
     """(E,) bool: the envs whose crop held no point in this observation (their cloud is zeros)."""
     return obs["num_padded"] >= num_points
+
+
+def sample_kept_points(xyz: torch.Tensor, keep: torch.Tensor, num_points: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices (E, N) of each row's FPS sample of its kept points, and num_padded (E,) (N for a row with none).
+    CPU tensors with Open3D installed: Open3D row by row, the datasets' own sampler (and faster than torch's loop
+    at these sizes); otherwise the batched torch sampler on the tensors' device."""
+    if xyz.device.type != "cpu" or not open3d_installed():
+        return batched_farthest_point_sample(xyz, keep, num_points, allow_empty=True)
+    pts, kept_rows = xyz.numpy(), keep.numpy()
+    idx, padded = np.zeros((len(pts), num_points), np.int64), np.full(len(pts), num_points, np.int64)
+    for e, row in enumerate(kept_rows):
+        kept = np.flatnonzero(row)
+        if len(kept):
+            cloud = farthest_point_sample(pts[e, kept], num_points)
+            idx[e], padded[e] = kept[cloud.indices], cloud.num_padded
+    return torch.from_numpy(idx), torch.from_numpy(padded)
 
 
 class PointCloudWrapper(gym.ObservationWrapper):
@@ -49,6 +80,31 @@ class PointCloudWrapper(gym.ObservationWrapper):
             "num_padded": gym.spaces.Box(0, num_points, (E,), np.int64),
         })
 
+    @classmethod
+    def from_dataset(cls, path: str | os.PathLike, num_envs: int = 1, sim_backend: str | None = None,
+                     **make_kwargs: Any) -> "PointCloudWrapper":
+        """The env a dataset was collected in (or a checkpoint trained for), observed as the file was: its task,
+        camera, crop box, point count, robot and control mode. `sim_backend`: the file's for one env, physx_cuda for
+        more (ManiSkill's CPU simulation holds one); `make_kwargs` go on to `gym.make`."""
+        spec = RolloutSpec.from_file(path)
+        if spec.suite != "maniskill":
+            raise StampError(f"{path} holds {spec.suite}/{spec.task}; PointCloudWrapper wraps ManiSkill envs")
+        if spec.obs.remove_outliers:
+            raise StampError(f"{path} was collected with --remove-outliers, which the wrapper's torch sampling does not do; "
+                             "its clouds would differ from the file's. Use envs.make_env for such a dataset.")
+        opts = ManiSkillEnv.check_env_options(spec.env_options)
+        robot = opts["robot_uids"] or ManiSkillEnv.default_robot(spec.task)
+        kwargs = env_kwargs(spec.task, spec.obs, opts["control_mode"], sim_backend or ("physx_cuda" if num_envs > 1 else opts["sim_backend"]),
+                            robot, num_envs)
+        return cls(gym.make(spec.task, **{**kwargs, **make_kwargs}), spec.obs.num_points, CropBox(spec.obs.crop_low, spec.obs.crop_high))
+
+    def observe_state(self, state: torch.Tensor | np.ndarray) -> dict[str, torch.Tensor]:
+        """The observation of simulator states (E, D) (ManiSkill's flat `get_state()`, a dataset's `obs/full_state`),
+        without stepping: a stored demo replayed through the wrapper."""
+        sim = self.env.unwrapped
+        sim.set_state(torch.as_tensor(np.asarray(state, dtype=np.float32)).reshape(sim.num_envs, -1).to(sim.device))
+        return self.observation(sim.get_obs())
+
     def reset(self, **kwargs: Any):
         raw, info = self.env.reset(**kwargs)
         if info.get("reconfigure"):  # a rebuilt scene numbers its segments anew
@@ -60,7 +116,7 @@ class PointCloudWrapper(gym.ObservationWrapper):
         pc = raw["pointcloud"]
         xyz = pc["xyzw"][..., :3]
         keep = foreground(pc, self._background) & crop_mask(xyz, self.box)
-        idx, padded = batched_farthest_point_sample(xyz, keep, self.num_points, allow_empty=True)
+        idx, padded = sample_kept_points(xyz, keep, self.num_points)
         cloud = xyz.gather(1, idx[..., None].expand(-1, -1, 3)).float()
         cloud = torch.where(cloud_empty({"num_padded": padded}, self.num_points)[:, None, None], 0.0, cloud)
         return {"point_cloud": cloud, "agent_pos": agent_state(raw, self.env.unwrapped), "num_padded": padded}

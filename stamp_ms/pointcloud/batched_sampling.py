@@ -40,7 +40,7 @@ def batched_farthest_point_sample(points: torch.Tensor, keep: torch.Tensor, num_
         rows = torch.nonzero(count == 0).flatten().tolist()
         raise EmptyCloudError(f"the point cloud of env(s) {rows} is empty after cropping: the crop box holds no points. "
                               "Check the camera and widen the crop box (--crop-low/--crop-high).")
-    B, P, _ = points.shape
+    B = points.shape[0]
     device = points.device
     rows = torch.arange(B, device=device)
     # kept points in their input order: order[b, k] is the k-th kept point of row b (stable sort keeps the order)
@@ -50,17 +50,20 @@ def batched_farthest_point_sample(points: torch.Tensor, keep: torch.Tensor, num_
     repeated = order.gather(1, cyclic)
     if bool((count <= num_points).all()):
         return repeated, (num_points - count).clamp(min=0)
-    # greedy FPS: start at the first kept point; dropped points get distance -1 so argmax never picks them
-    pts = points.to(dtype)
-    dist = torch.where(keep, torch.full((B, P), float("inf"), dtype=dtype, device=device), torch.full((B, P), -1.0, dtype=dtype, device=device))
-    chosen = torch.empty(B, num_points, dtype=torch.long, device=device)
-    chosen[:, 0] = order[:, 0]
+    # greedy FPS over the kept points only, gathered in input order (K = the most any row keeps): padding rows get
+    # distance -1, which the non-negative distances never lower, so argmax never picks them; ties go to the lowest
+    # index (argmax's first maximum), which in input order is Open3D's rule
+    K = int(count.max())
+    order = order[:, :K]
+    pts = points.gather(1, order[..., None].expand(-1, -1, 3)).to(dtype)
+    valid = torch.arange(K, device=device)[None] < count[:, None]
+    dist = torch.where(valid, torch.full((B, K), float("inf"), dtype=dtype, device=device), torch.full((B, K), -1.0, dtype=dtype, device=device))
+    chosen = torch.zeros(B, num_points, dtype=torch.long, device=device)
     for k in range(1, num_points):
         last = pts[rows, chosen[:, k - 1]]  # (B, 3)
-        d = ((pts - last[:, None]) ** 2).sum(dim=-1)
-        dist = torch.minimum(dist, torch.where(keep, d, dist))
+        dist = torch.minimum(dist, ((pts - last[:, None]) ** 2).sum(dim=-1))
         chosen[:, k] = dist.argmax(dim=1)
-    chosen = chosen.sort(dim=1).values  # Open3D's order: selected points in input order
+    chosen = order.gather(1, chosen).sort(dim=1).values  # Open3D's order: selected points in input order
     sampled = torch.where((count <= num_points)[:, None], repeated, chosen)
     return sampled, (num_points - count).clamp(min=0)
 

@@ -78,3 +78,19 @@ def test_a_collected_maniskill_file_stores_the_registered_limit(maniskill_datase
     from stamp_ms.data import read_info
 
     assert read_info(maniskill_dataset[0]).env_args["max_episode_steps"] == 50
+
+
+def test_the_wrapper_made_from_a_checkpoint_observes_as_its_dataset(maniskill_checkpoint, maniskill_dataset):
+    from envs.env_spec import RolloutSpec
+    from envs.maniskill_wrapper import PointCloudWrapper
+
+    spec = RolloutSpec.from_file(maniskill_dataset[0])
+    assert RolloutSpec.from_file(maniskill_checkpoint) == spec
+    env = PointCloudWrapper.from_dataset(maniskill_checkpoint)
+    try:
+        obs, _ = env.reset(seed=3)
+        assert obs["point_cloud"].shape == (1, spec.obs.num_points, 3)
+        assert (tuple(env.box.low), tuple(env.box.high)) == (tuple(spec.obs.crop_low), tuple(spec.obs.crop_high))
+        assert env.unwrapped.control_mode == spec.env_options.get("control_mode", "pd_joint_pos")
+    finally:
+        env.close()
