@@ -3,6 +3,7 @@
   python datagen/inspect_dataset.py data/metaworld/assembly.h5
   python datagen/inspect_dataset.py data/metaworld/assembly.h5 --render clouds.png --demo 0
   python datagen/inspect_dataset.py data/metaworld/assembly.h5 --replay 0
+  python datagen/inspect_dataset.py data/maniskill/PullCube-v1.h5 --replay 1 --by-states
 """
 
 import argparse
@@ -22,7 +23,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render", type=output_file, metavar="OUT.png", help="draw point-cloud frames of --demo into a PNG")
     p.add_argument("--demo", type=non_negative_int, default=0, help="demo index for --render")
     p.add_argument("--frames", type=positive_int, default=4, help="frames to draw with --render (evenly spaced)")
-    p.add_argument("--replay", type=non_negative_int, metavar="K", help="replay demo K in the simulator and report success and state drift")
+    p.add_argument("--replay", type=non_negative_int, metavar="K",
+                   help="replay demo K's actions from its initial state; report success, state drift and cloud drift "
+                        "(exit 1 on a mismatch)")
+    p.add_argument("--by-states", action="store_true",
+                   help="with --replay: set each stored state and render it instead of stepping (ManiSkill demos whose "
+                        "action replay drifts at contacts, as ManiSkill's replay_trajectory --use-env-states)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
 
@@ -114,15 +120,17 @@ def main() -> int:
     if args.render:
         render(args.file, args.demo, args.frames, args.render)
     if args.replay is not None:
-        from datagen.replay import replay_demo
+        from datagen.replay import CLOUD_TOLERANCE_M, replay_demo
 
-        r = replay_demo(str(args.file), args.replay)
-        verdict = "OK" if r.success_replayed == r.success_stored and r.max_state_drift < 1e-6 else "MISMATCH"
-        print(
-            f"replay {r.demo}: {r.steps} steps, success stored {r.success_stored} / replayed {r.success_replayed}, "
-            f"max state drift {r.max_state_drift:.3g}, final {r.final_state_drift:.3g}, max cloud drift {r.max_cloud_drift:.3g} m  [{verdict}]"
-        )
-        return 0 if verdict == "OK" else 1
+        r = replay_demo(str(args.file), args.replay, by_states=args.by_states)
+        how = "stored states rendered again" if r.by_states else (f"success stored {r.success_stored} / replayed {r.success_replayed}, "
+                                                                  f"max state drift {r.max_state_drift:.3g}, final {r.final_state_drift:.3g}")
+        print(f"replay {r.demo}: {r.steps} steps, {how}, clouds identical in {r.identical_clouds}/{r.steps} frames, "
+              f"max cloud drift {r.max_cloud_drift:.3g} m (tolerance {CLOUD_TOLERANCE_M} m)  [{'OK' if r.ok() else 'MISMATCH'}]")
+        if not r.ok() and not r.by_states and r.max_state_drift >= 1e-6 and s["suite"] == "maniskill":
+            print("  ManiSkill's CPU physics started from a stored state can drift at contacts (its solver history is not in the "
+                  "state). Check the clouds against the states with --by-states, as ManiSkill's own replay uses --use-env-states.")
+        return 0 if r.ok() else 1
     return 0
 
 

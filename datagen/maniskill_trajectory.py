@@ -105,8 +105,7 @@ def maniskill_episodes(env: PointCloudEnv, trajs: list[tuple[h5py.Group, dict[st
         frames: dict[str, list[np.ndarray]] = {}
         padded = []
         for state in states[:-1]:
-            env.set_sim_state(state)
-            obs = env.observe_current()
+            obs = env.observe_state(state)
             padded.append(int(obs.pop("num_padded")))
             for k, v in obs.items():
                 frames.setdefault(k, []).append(v)

@@ -215,7 +215,9 @@ class _ActionLog(gym.Wrapper):
 class ManiSkillEnv(PointCloudEnv):
     # As ManiSkill's baselines evaluate, so that both success_once and success_at_end mean something
     runs_to_limit = True
-    cannot_reobserve = "its state hook is observe_current, which renders the simulator as it stands"
+    cannot_reobserve = ("a restored state places the robot's links by kinematics, not as the step left them: agent_pos "
+                        "differs by ~1e-7 and edge pixels of the clouds flip (measured on PickCube), so a recloud could "
+                        "not check its clouds bit for bit")
 
     def __init__(self, task: str, obs_config: ObsConfig, control_mode: str, sim_backend: str, robot_uids: str | None) -> None:
         super().__init__(task, obs_config)
@@ -377,6 +379,11 @@ class ManiSkillEnv(PointCloudEnv):
     def observe_current(self) -> dict[str, np.ndarray]:
         """The observation of the simulator's current state (after `set_sim_state`), without stepping."""
         return self._observe(self._sim.get_obs())
+
+    def observe_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Restore `state` and observe it (what the trajectory import stores for every state)."""
+        self.set_sim_state(state)
+        return self.observe_current()
 
     def _observe(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
         self.last_raw_obs = raw

@@ -57,6 +57,8 @@ def test_motion_planned_trajectory_imports_and_replays(motion_planned, tmp_path)
         assert json.loads(demo.attrs["episode_record"])["episode_seed"] == 0
     r = run_cli("inspect_dataset", out, "--replay", "0")
     assert r.returncode == 0 and "[OK]" in r.stdout, r.stdout + r.stderr
+    r = run_cli("inspect_dataset", out, "--replay", "0", "--by-states")  # the import rendered exactly these states
+    assert r.returncode == 0 and f"clouds identical in {T}/{T} frames, max cloud drift 0 m" in r.stdout, r.stdout + r.stderr
 
 
 def test_export_replays_in_maniskill(maniskill_dataset, tmp_path):

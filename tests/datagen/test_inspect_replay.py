@@ -2,7 +2,9 @@ import json
 import subprocess
 import sys
 
-from datagen.replay import replay_demo
+import numpy as np
+
+from datagen.replay import CLOUD_TOLERANCE_M, ReplayReport, cloud_distance, replay_demo
 from tests.conftest import REPO, run_cli
 
 
@@ -10,7 +12,21 @@ def test_replay_of_a_collected_demo_succeeds_exactly(reach_dataset):
     out, _ = reach_dataset
     rep = replay_demo(str(out), 1)
     assert rep.success_stored and rep.success_replayed
-    assert rep.max_state_drift == 0.0 and rep.max_cloud_drift == 0.0
+    assert rep.max_state_drift == 0.0 and rep.max_cloud_drift == 0.0 and rep.identical_clouds == rep.steps and rep.ok()
+    by_states = replay_demo(str(out), 1, by_states=True)  # MetaWorld's observe_state renders a state as the step did
+    assert by_states.identical_clouds == by_states.steps and by_states.ok()
+
+
+def test_clouds_are_compared_as_sets_and_a_real_drift_fails():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-0.2, 0.2, (256, 3))
+    assert cloud_distance(a, a[rng.permutation(256)]) == 0.0  # the same points in another order: no drift
+    b = a.copy()
+    b[7] = (0.0, 0.0, 0.6)  # one point moved out of the cloud, at least 40 cm from every other
+    assert 0.4 <= cloud_distance(a, b) <= 0.6 + 0.2 * np.sqrt(3)
+    report = ReplayReport("demo_0", 10, True, True, 0.0, 0.0, cloud_distance(a, b), 9)
+    assert not report.ok() and ReplayReport("demo_0", 10, True, True, 0.0, 0.0, CLOUD_TOLERANCE_M / 2, 9).ok()
+    assert not ReplayReport("demo_0", 10, True, True, 1e-3, 0.0, 0.0, 10).ok()  # states drifted: no longer the same run
 
 
 def test_inspect_cli_summary_render_and_replay(reach_dataset, tmp_path):

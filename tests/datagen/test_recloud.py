@@ -112,7 +112,7 @@ def test_existing_output_with_other_settings_is_refused(source, recloud64):
     assert sha256(src) == digest
 
 
-@pytest.mark.parametrize("suite, says", [("adroit", "last substep"), ("maniskill", "observe_current")])
+@pytest.mark.parametrize("suite, says", [("adroit", "last substep"), ("maniskill", "edge pixels")])
 def test_suites_that_cannot_reproduce_their_observations_are_refused(source, tmp_path, suite, says):
     from datagen.recloud import read_source
     from stamp_ms.errors import StampError
