@@ -23,7 +23,7 @@ from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
 from envs.batched import BatchedEnv, BatchStep, EpisodeStart
 from envs.env_spec import RolloutSpec
-from envs.maniskill_env import ManiSkillEnv, env_kwargs
+from envs.maniskill_env import ManiSkillEnv, env_kwargs, render_camera_rgb
 from envs.maniskill_wrapper import PointCloudWrapper, cloud_empty
 from stamp_ms.errors import EmptyCloudError, StampError
 from stamp_ms.pointcloud import CropBox
@@ -82,9 +82,8 @@ class ManiSkillBatchedEnv(BatchedEnv):
                          self._t >= self.spec.max_steps, cloud_empty(obs, self.wrapper.num_points))
 
     def render_rgb(self, env_ids: Sequence[int]) -> list[np.ndarray]:
-        o = self.spec.obs
-        rgb = self.wrapper.camera_rgb(torch.as_tensor(list(env_ids), device=self.device), o.width, o.height)
-        return list(rgb.cpu().numpy())
+        rgb = render_camera_rgb(self.wrapper.unwrapped)  # every scene renders; only recorded episodes ask
+        return [rgb[e] for e in env_ids]
 
     def close(self) -> None:
         self._seeder.close()

@@ -104,6 +104,12 @@ def env_kwargs(task: str, obs: ObsConfig, control_mode: str, sim_backend: str, r
             "robot_uids": robot_uids, "render_mode": "rgb_array", "sensor_configs": {"base_camera": camera}}
 
 
+def render_camera_rgb(sim: Any) -> np.ndarray:
+    """(E, H, W, 3) uint8: ManiSkill's human render camera of every scene (needs render_mode="rgb_array")."""
+    rgb = sim.render()
+    return (rgb.cpu().numpy() if hasattr(rgb, "cpu") else np.asarray(rgb)).astype(np.uint8).reshape(-1, *rgb.shape[-3:])
+
+
 def registered_max_steps(task: str) -> int | None:
     """The episode limit ManiSkill registers for `task` (the made env's own spec does not carry it)."""
     spec = REGISTERED_ENVS.get(task)
@@ -426,10 +432,9 @@ class ManiSkillEnv(PointCloudEnv):
                           rotation=tuple(tuple(float(v) for v in row) for row in m[:3, :3]))
 
     def render_rgb(self) -> np.ndarray:
-        """The base camera's colour image of the current state (the pixels behind the cloud), for videos."""
-        o = self.obs_config
-        rgb = self.last_raw_obs["pointcloud"]["rgb"][0, : o.width * o.height].cpu().numpy()
-        return rgb.reshape(o.height, o.width, 3).copy()
+        """ManiSkill's render camera (the task's own 512-px view) of the current state, for videos: the cloud's camera
+        has 128 px, too few to see the object."""
+        return render_camera_rgb(self._sim)[0]
 
     def env_args(self) -> dict[str, Any]:
         return {

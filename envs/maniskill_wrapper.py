@@ -120,8 +120,3 @@ class PointCloudWrapper(gym.ObservationWrapper):
         cloud = xyz.gather(1, idx[..., None].expand(-1, -1, 3)).float()
         cloud = torch.where(cloud_empty({"num_padded": padded}, self.num_points)[:, None, None], 0.0, cloud)
         return {"point_cloud": cloud, "agent_pos": agent_state(raw, self.env.unwrapped), "num_padded": padded}
-
-    def camera_rgb(self, env_ids: Any, width: int, height: int) -> torch.Tensor:
-        """(len(env_ids), H, W, 3) uint8: the (single) camera's colour image behind the last cloud."""
-        rgb = self.last_raw_obs["pointcloud"]["rgb"][env_ids, : width * height]
-        return rgb.reshape(-1, height, width, 3)

@@ -1,9 +1,11 @@
 """Rollout videos: the camera image beside the point cloud the policy saw, as MP4 (imageio + ffmpeg).
 
-The cloud is drawn from a fixed oblique view of the workspace crop box
-(orthographic, far points first, coloured by height), so frames of one video
-and videos of one task share their framing. A bar on top turns green once the
-episode has succeeded.
+The cloud is drawn from a fixed oblique view (orthographic, far points first,
+coloured by height) of the box the episode's points fill (`cloud_bounds` over
+all its frames), so a video's frames share their framing and the objects fill
+the panel instead of a crop box that may be much larger. Each frame says its
+step; a bar on top turns green, with the word "success", once the episode has
+succeeded.
 """
 
 from __future__ import annotations
@@ -15,11 +17,13 @@ from typing import Sequence
 import imageio.v2 as imageio
 import numpy as np
 from matplotlib import colormaps
+from PIL import Image, ImageDraw, ImageFont
 
 from stamp_ms.atomic_files import atomic_path
 
 BACKGROUND = np.array([28, 28, 32], dtype=np.uint8)
 SUCCESS_BAR = (np.array([150, 150, 150], dtype=np.uint8), np.array([40, 190, 60], dtype=np.uint8))
+_FONT = ImageFont.load_default(size=14)
 
 
 def _view_rotation(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
@@ -52,17 +56,42 @@ def cloud_image(points: np.ndarray, low: Sequence[float], high: Sequence[float],
     return img
 
 
+def cloud_bounds(clouds: Sequence[np.ndarray], margin: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """The box (low, high) that holds every point of `clouds`, grown by `margin` of its size on each side (1 cm at
+    least, so a flat or single-point cloud still has a box)."""
+    pts = np.concatenate([np.asarray(c, float).reshape(-1, 3) for c in clouds])
+    low, high = pts.min(axis=0), pts.max(axis=0)
+    pad = np.maximum(margin * (high - low), 0.01)
+    return low - pad, high + pad
+
+
 def _resize_nearest(img: np.ndarray, size: int) -> np.ndarray:
     rows = (np.arange(size) * img.shape[0] / size).astype(int)
     cols = (np.arange(size) * img.shape[1] / size).astype(int)
     return img[rows][:, cols]
 
 
+def _label(frame: np.ndarray, text: str, xy: tuple[int, int], colour: tuple[int, int, int]) -> None:
+    """Draw `text` on a dark box at `xy` (top-left) into `frame`, in place."""
+    image = Image.fromarray(frame)
+    draw = ImageDraw.Draw(image)
+    box = draw.textbbox(xy, text, font=_FONT)
+    draw.rectangle((box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2), fill=tuple(int(c) for c in BACKGROUND))
+    draw.text(xy, text, fill=colour, font=_FONT)
+    frame[:] = np.asarray(image)
+
+
 def compose_frame(rgb: np.ndarray, points: np.ndarray, low: Sequence[float], high: Sequence[float],
-                  success: bool, size: int = 256) -> np.ndarray:
-    """Camera image | cloud picture, (size, 2*size, 3), with the success bar on top."""
-    frame = np.concatenate([_resize_nearest(rgb, size), cloud_image(points, low, high, size)], axis=1)
+                  success: bool, size: int = 256, step: int | None = None, steps: int | None = None) -> np.ndarray:
+    """Camera image | cloud picture, (size, 2*size, 3), with the success bar on top and, given `step` (of `steps`),
+    the step counter."""
+    frame = np.concatenate([_resize_nearest(rgb, size), cloud_image(points, low, high, size, radius_px=2 if len(points) <= 512 else 1)],
+                           axis=1)
     frame[:6] = SUCCESS_BAR[int(bool(success))]
+    if step is not None:
+        _label(frame, f"step {step}" + (f" / {steps}" if steps else ""), (8, 12), (235, 235, 235))
+    if success:
+        _label(frame, "success", (size + 8, 12), tuple(int(c) for c in SUCCESS_BAR[1]))
     return frame
 
 

@@ -52,7 +52,7 @@ def test_steps_run_to_the_limit_with_tensors(envs):
         out = batched.step(torch.zeros(1, single.action_dim))
         assert out.done.tolist() == [t == SPEC.max_steps - 1] and out.reward.shape == (1,) and out.success.dtype == torch.bool
     (rgb,) = batched.render_rgb([0])
-    assert rgb.shape == (SPEC.obs.height, SPEC.obs.width, 3) and rgb.dtype == np.uint8
+    assert rgb.shape == (512, 512, 3) and rgb.dtype == np.uint8  # ManiSkill's render camera, not the cloud's 128 px
     assert batched.partial_reset and "physx_cpu" in batched.description
 
 

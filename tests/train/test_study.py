@@ -208,11 +208,22 @@ def test_a_failing_stage_is_named_and_the_others_finish(finished_study):
 
 @pytest.mark.slow
 def test_a_killed_study_reruns_only_what_was_not_finished(finished_study, tmp_path):
+    """The finished study with drawer-close's trainings and evaluations undone (so that the test runs 4 stages, not
+    15), run again and killed once its first training has finished, then run to the end."""
     study, done_out, _ = finished_study
     out = tmp_path / "out"
+    shutil.copytree(done_out, out)
+    undone = [p.stem for p in (out / "done").glob("*-metaworld-drawer-close-*.json")]
+    assert sorted(n.split("-")[0] for n in undone) == ["eval", "eval", "train", "train"]
+    for name in undone:
+        (out / "done" / f"{name}.json").unlink()
+        (out / "logs" / f"{name}.log").unlink()
+    shutil.rmtree(out / "runs" / "metaworld" / "drawer-close")
+    shutil.rmtree(out / "report")
+    before = {p.name for p in (out / "done").glob("*.json")}
     proc = study_cli("run", study, "--out", out, background=True)
     deadline = time.time() + 600
-    while time.time() < deadline and not list((out / "done").glob("train-*.json")) and proc.poll() is None:
+    while time.time() < deadline and not list((out / "done").glob("train-*drawer-close*.json")) and proc.poll() is None:
         time.sleep(0.5)
     assert proc.poll() is None, proc.communicate()[0]
     os.kill(proc.pid, signal.SIGKILL)  # the driver, with its local Ray, mid-study
@@ -223,13 +234,15 @@ def test_a_killed_study_reruns_only_what_was_not_finished(finished_study, tmp_pa
     assert not stage_processes(out), "a stage of the killed study runs on"
     time.sleep(3)  # a stage whose program had just ended may still be writing its done record
     finished = {p.name: p.stat().st_mtime_ns for p in (out / "done").glob("*.json")}
-    assert any(n.startswith("train-") for n in finished) and len(finished) < 10
+    new = set(finished) - before
+    assert any(n.startswith("train-") for n in new) and len(new) < len(undone)
     r = study_cli("run", study, "--out", out)
     assert r.returncode == 1, r.stdout + r.stderr  # the missing task fails again; everything else finishes
     assert f"{len(finished)} already done" in r.stdout
     assert all((out / "done" / n).stat().st_mtime_ns == t for n, t in finished.items())  # not rerun
-    for n in finished:  # one attempt in each finished stage's log: it ran once, in the killed study
+    for n in finished:  # one attempt in each finished stage's log: it ran once
         assert (out / "logs" / n.replace(".json", ".log")).read_text().count("# attempt ") == 1
+    assert {p.stem for p in (out / "done").glob("*.json")} >= set(undone)
     assert (out / "report" / "table.csv").read_text() == (done_out / "report" / "table.csv").read_text()
     tables = [[line for line in (o / "report" / "table.md").read_text().splitlines() if not line.startswith("Compute:")]
               for o in (out, done_out)]  # all but the line of stage wall times

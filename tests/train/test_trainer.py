@@ -120,7 +120,7 @@ def test_a_file_without_held_out_demos_is_said(reach_dataset, tmp_path, capsys):
 
 def test_ddp_with_two_gloo_processes_matches_one_process(small_dataset, tmp_path):
     args = ["--data", str(small_dataset), "--preset", "tiny", "--steps", "4", "--batch-size", "32", "--eval-every", "0", "--lr", "1e-3",
-            "--final-episodes", "0"]  # only the weights are compared
+            "--final-episodes", "0", "--rollout-episodes", "0"]  # only the weights are compared: no rollouts at all
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     single = subprocess.run([sys.executable, "train/run.py", *args, "--out", str(tmp_path / "one")], cwd=REPO,
                             capture_output=True, text=True, env=env, timeout=600)

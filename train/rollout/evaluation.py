@@ -28,7 +28,7 @@ from envs.worker_pool import WorkerPoolEnv
 from stamp_ms.errors import StampError
 from stamp_ms.models.policy import Policy
 from stamp_ms.rollout import PolicyAgent
-from stamp_ms.rollout.video import compose_frame, write_video
+from stamp_ms.rollout.video import cloud_bounds, compose_frame, write_video
 from train.rollout.runner import EvalResult, run_episodes
 from train.rollout.thread_placement import threads_beside
 
@@ -90,12 +90,13 @@ class RolloutEvaluator:
                                 record=record, keep_actions=keep_actions, progress=progress, desc=desc)
 
     def write_videos(self, result: EvalResult, out_dir: str | os.PathLike, fps: int = 20) -> list[Path]:
-        """One MP4 per recorded episode: camera image | the policy's point cloud."""
+        """One MP4 per recorded episode: camera image | the policy's point cloud, framed to the episode's points."""
         paths = []
         for j, rec in sorted(result.recordings.items()):
             ep = result.episodes[j]
-            frames = [compose_frame(rgb, pts, self.spec.obs.crop_low, self.spec.obs.crop_high, ok)
-                      for rgb, pts, ok in zip(rec.rgb, rec.clouds, rec.success)]
+            low, high = cloud_bounds(rec.clouds)
+            frames = [compose_frame(rgb, pts, low, high, ok, step=t, steps=self.spec.max_steps)
+                      for t, (rgb, pts, ok) in enumerate(zip(rec.rgb, rec.clouds, rec.success))]
             name = f"{self.spec.task}_episode{j:03d}_{'success' if ep.success else 'failure'}.mp4"
             paths.append(write_video(Path(out_dir) / name, frames, fps))
         return paths
