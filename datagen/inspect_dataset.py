@@ -111,7 +111,10 @@ def render(path: Path, demo: int, n_frames: int, out: Path) -> None:
 
 
 def main() -> int:
-    args = build_parser().parse_args()
+    parser = build_parser()
+    args = parser.parse_args()
+    if args.by_states and args.replay is None:
+        parser.error("--by-states goes with --replay K (it says how demo K is replayed)")
     s = summarize(args.file)
     if args.json:
         print(json.dumps(s, indent=2))

@@ -32,8 +32,8 @@ class ReplayReport:
     demo: str
     steps: int
     success_stored: bool
-    success_replayed: bool
-    max_state_drift: float  # max |state_replayed - state_stored| over all steps and state entries
+    success_replayed: bool  # by_states: the stored flag (nothing was stepped)
+    max_state_drift: float  # max |state_replayed - state_stored| over all steps and state entries (0 by_states)
     final_state_drift: float
     max_cloud_drift: float  # the largest set distance between a replayed cloud and the stored one (m)
     identical_clouds: int  # frames whose replayed cloud equals the stored one exactly
@@ -48,10 +48,17 @@ class ReplayReport:
 CLOUD_TOLERANCE_M = 0.01  # a pixel at an edge may flip when links are placed by kinematics (ManiSkill PullCube: 4.6 mm seen)
 
 
+def _farthest_nearest(a: np.ndarray, b: np.ndarray, rows: int = 512) -> float:
+    """max over the points of `a` of the distance to the nearest point of `b`, in blocks of `rows` (memory stays
+    rows x M)."""
+    b = b.astype(np.float64)
+    return max(float(np.sqrt(((a[i:i + rows, None].astype(np.float64) - b[None]) ** 2).sum(-1)).min(axis=1).max())
+               for i in range(0, len(a), rows))
+
+
 def cloud_distance(a: np.ndarray, b: np.ndarray) -> float:
     """Symmetric Hausdorff distance of two clouds (N, 3) and (M, 3), in their units."""
-    d = np.sqrt(((a[:, None, :].astype(np.float64) - b[None, :, :]) ** 2).sum(-1))
-    return float(max(d.min(axis=1).max(), d.min(axis=0).max()))
+    return max(_farthest_nearest(a, b), _farthest_nearest(b, a))
 
 
 def replay_demo(path: str, demo: int, by_states: bool = False) -> ReplayReport:

@@ -190,8 +190,9 @@ class PointCloudEnv(abc.ABC):
 
     def observe_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
         """The observation of a stored state, rendered without stepping (`datagen/recloud.py`): call it for an
-        episode's states in order, after `reset_to` of that episode. Suites that cannot do so keep this refusal
-        and say why in `cannot_reobserve`."""
+        episode's states in order, after `reset_to` of that episode. Suites that cannot do so keep this refusal;
+        `cannot_reobserve` says why a recloud is refused (ManiSkill renders a state, but not bit for bit as the
+        step did, so it has this hook and a reason)."""
         raise StampError(f"the {self.suite} adapter cannot render a stored simulator state ({self.cannot_reobserve}), so "
                          "its datasets cannot be reclouded; collect the dataset again with the new observation options")
 

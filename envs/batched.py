@@ -35,7 +35,7 @@ class BatchStep:
     obs: dict[str, torch.Tensor]  # point_cloud (E, N, 3), agent_pos (E, D_s)
     reward: torch.Tensor  # (E,) float
     success: torch.Tensor  # (E,) bool: the task's success flag after this step
-    done: torch.Tensor  # (E,) bool: the episode reached its step limit
+    done: torch.Tensor  # (E,) bool: the episode reached its step limit (worker processes also flag a lost cloud's end)
     cloud_lost: torch.Tensor  # (E,) bool: the crop held no point after this step (the scene left the camera's view):
     # the episode cannot go on and ends as a failure; its row of `obs` is not a cloud
 

@@ -23,10 +23,9 @@ from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
 from envs.batched import BatchedEnv, BatchStep, EpisodeStart
 from envs.env_spec import RolloutSpec
-from envs.maniskill_env import ManiSkillEnv, env_kwargs, render_camera_rgb
+from envs.maniskill_env import ManiSkillEnv, render_camera_rgb
 from envs.maniskill_wrapper import PointCloudWrapper, cloud_empty
 from stamp_ms.errors import EmptyCloudError, StampError
-from stamp_ms.pointcloud import CropBox
 
 
 class ManiSkillBatchedEnv(BatchedEnv):
@@ -43,8 +42,7 @@ class ManiSkillBatchedEnv(BatchedEnv):
         # GPU env, which switches SAPIEN's PhysX to GPU mode process-wide (this pairing awaits a GPU machine's check)
         self._seeder = gym.make(spec.task, obs_mode="state", num_envs=1, sim_backend="physx_cpu",
                                 control_mode=opts["control_mode"], robot_uids=robot)
-        self.wrapper = PointCloudWrapper(gym.make(spec.task, **env_kwargs(spec.task, spec.obs, opts["control_mode"], backend, robot, num_envs)),
-                                         spec.obs.num_points, CropBox(spec.obs.crop_low, spec.obs.crop_high))
+        self.wrapper = PointCloudWrapper.from_spec(spec, num_envs, backend)
         self.vec = ManiSkillVectorEnv(self.wrapper, auto_reset=False, ignore_terminations=True, record_metrics=False)
         sim = self.wrapper.unwrapped
         self.device = torch.device(sim.device)
@@ -82,8 +80,7 @@ class ManiSkillBatchedEnv(BatchedEnv):
                          self._t >= self.spec.max_steps, cloud_empty(obs, self.wrapper.num_points))
 
     def render_rgb(self, env_ids: Sequence[int]) -> list[np.ndarray]:
-        rgb = render_camera_rgb(self.wrapper.unwrapped)  # every scene renders; only recorded episodes ask
-        return [rgb[e] for e in env_ids]
+        return list(render_camera_rgb(self.wrapper.unwrapped, env_ids))  # only recorded episodes ask
 
     def close(self) -> None:
         self._seeder.close()

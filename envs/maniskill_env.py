@@ -17,7 +17,7 @@ import inspect
 import math
 from dataclasses import dataclass
 from importlib import metadata
-from typing import Any
+from typing import Any, Sequence
 
 import gymnasium as gym
 import mani_skill
@@ -104,10 +104,14 @@ def env_kwargs(task: str, obs: ObsConfig, control_mode: str, sim_backend: str, r
             "robot_uids": robot_uids, "render_mode": "rgb_array", "sensor_configs": {"base_camera": camera}}
 
 
-def render_camera_rgb(sim: Any) -> np.ndarray:
-    """(E, H, W, 3) uint8: ManiSkill's human render camera of every scene (needs render_mode="rgb_array")."""
-    rgb = sim.render()
-    return (rgb.cpu().numpy() if hasattr(rgb, "cpu") else np.asarray(rgb)).astype(np.uint8).reshape(-1, *rgb.shape[-3:])
+def render_camera_rgb(sim: Any, env_ids: Sequence[int] | None = None) -> np.ndarray:
+    """(len(env_ids), H, W, 3) uint8 (every scene without `env_ids`): ManiSkill's human render camera (render_mode
+    "rgb_array"). Every scene renders; only the asked rows leave the device."""
+    rgb = torch.as_tensor(sim.render())
+    rgb = rgb.reshape(-1, *rgb.shape[-3:])
+    if env_ids is not None:
+        rgb = rgb[torch.as_tensor(list(env_ids), device=rgb.device)]
+    return rgb.cpu().numpy().astype(np.uint8)
 
 
 def registered_max_steps(task: str) -> int | None:

@@ -71,7 +71,6 @@ class PointCloudWrapper(gym.ObservationWrapper):
             raise ValueError(f"PointCloudWrapper needs gym.make(..., obs_mode='pointcloud'), got obs_mode={env.unwrapped.obs_mode!r}")
         self.num_points = num_points
         self.box = crop or CropBox(MANISKILL_CROP_LOW, MANISKILL_CROP_HIGH)
-        self.last_raw_obs: dict[str, Any] = {}
         self._background = segment_groups(env.unwrapped)[0]["background"]
         E, D = env.unwrapped.num_envs, int(agent_state(env.unwrapped.get_obs(), env.unwrapped).shape[-1])
         self.observation_space = gym.spaces.Dict({
@@ -81,28 +80,35 @@ class PointCloudWrapper(gym.ObservationWrapper):
         })
 
     @classmethod
-    def from_dataset(cls, path: str | os.PathLike, num_envs: int = 1, sim_backend: str | None = None,
-                     **make_kwargs: Any) -> "PointCloudWrapper":
-        """The env a dataset was collected in (or a checkpoint trained for), observed as the file was: its task,
-        camera, crop box, point count, robot and control mode. `sim_backend`: the file's for one env, physx_cuda for
-        more (ManiSkill's CPU simulation holds one); `make_kwargs` go on to `gym.make`."""
-        spec = RolloutSpec.from_file(path)
+    def from_spec(cls, spec: RolloutSpec, num_envs: int = 1, sim_backend: str | None = None, **make_kwargs: Any) -> "PointCloudWrapper":
+        """A ManiSkill env observed as `spec` says: its task, camera, crop box, point count, robot and control mode.
+        `sim_backend`: the spec's for one env, physx_cuda for more (ManiSkill's CPU simulation holds one);
+        `make_kwargs` go on to `gym.make`."""
         if spec.suite != "maniskill":
-            raise StampError(f"{path} holds {spec.suite}/{spec.task}; PointCloudWrapper wraps ManiSkill envs")
+            raise StampError(f"{spec.suite}/{spec.task} is not a ManiSkill task; PointCloudWrapper wraps ManiSkill envs")
         if spec.obs.remove_outliers:
-            raise StampError(f"{path} was collected with --remove-outliers, which the wrapper's torch sampling does not do; "
-                             "its clouds would differ from the file's. Use envs.make_env for such a dataset.")
+            raise StampError("its clouds were made with --remove-outliers, which the wrapper does not do (it crops and samples "
+                             "as collection does, but drops no outliers), so its clouds would differ. Use envs.make_env instead.")
         opts = ManiSkillEnv.check_env_options(spec.env_options)
         robot = opts["robot_uids"] or ManiSkillEnv.default_robot(spec.task)
-        kwargs = env_kwargs(spec.task, spec.obs, opts["control_mode"], sim_backend or ("physx_cuda" if num_envs > 1 else opts["sim_backend"]),
-                            robot, num_envs)
+        backend = sim_backend or ("physx_cuda" if num_envs > 1 else opts["sim_backend"])
+        kwargs = env_kwargs(spec.task, spec.obs, opts["control_mode"], backend, robot, num_envs)
         return cls(gym.make(spec.task, **{**kwargs, **make_kwargs}), spec.obs.num_points, CropBox(spec.obs.crop_low, spec.obs.crop_high))
+
+    @classmethod
+    def from_dataset(cls, path: str | os.PathLike, num_envs: int = 1, sim_backend: str | None = None,
+                     **make_kwargs: Any) -> "PointCloudWrapper":
+        """The env a dataset was collected in (or a checkpoint trained for), observed as the file was (`from_spec`)."""
+        try:
+            return cls.from_spec(RolloutSpec.from_file(path), num_envs, sim_backend, **make_kwargs)
+        except StampError as e:
+            raise StampError(f"{path}: {e}") from e
 
     def observe_state(self, state: torch.Tensor | np.ndarray) -> dict[str, torch.Tensor]:
         """The observation of simulator states (E, D) (ManiSkill's flat `get_state()`, a dataset's `obs/full_state`),
         without stepping: a stored demo replayed through the wrapper."""
         sim = self.env.unwrapped
-        sim.set_state(torch.as_tensor(np.asarray(state, dtype=np.float32)).reshape(sim.num_envs, -1).to(sim.device))
+        sim.set_state(torch.as_tensor(state, dtype=torch.float32, device=sim.device).reshape(sim.num_envs, -1))
         return self.observation(sim.get_obs())
 
     def reset(self, **kwargs: Any):
@@ -112,7 +118,6 @@ class PointCloudWrapper(gym.ObservationWrapper):
         return self.observation(raw), info
 
     def observation(self, raw: dict[str, Any]) -> dict[str, torch.Tensor]:
-        self.last_raw_obs = raw
         pc = raw["pointcloud"]
         xyz = pc["xyzw"][..., :3]
         keep = foreground(pc, self._background) & crop_mask(xyz, self.box)

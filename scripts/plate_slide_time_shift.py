@@ -42,6 +42,8 @@ def shift_check(ckpt: Path, data: Path, steps: range, shift: int, seed: int = 0)
     with torch.no_grad():
         for demo in range(len(ds.demos)):
             ts = [t for t in steps if t + shift < ds.lengths[demo]]
+            if not ts:  # a held-out demo too short for these steps
+                continue
             now, later = batch_of(ds, demo, ts), batch_of(ds, demo, [t + shift for t in ts])
             shifted = {**now, "timesteps": now["timesteps"] + shift}
             noise = lambda s: torch.Generator().manual_seed(s)  # noqa: E731
@@ -57,6 +59,8 @@ def shift_check(ckpt: Path, data: Path, steps: range, shift: int, seed: int = 0)
                 "demo_change": (a_later - a_now).norm(dim=-1),
                 "toward_later": ((moved - a_later).norm(dim=-1) < (base - a_later).norm(dim=-1)).float(),
             })
+    if not rows:
+        raise SystemExit(f"no held-out demo of {data} is longer than step {steps[0]} + {shift}: choose earlier --first/--last")
     cat = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
     return {"checkpoint": str(ckpt), "time_index": policy.cfg.time_index if policy.cfg.time_embedding else "none", "windows": int(len(cat["shift_change"])),
             **{k: float(v.mean()) for k, v in cat.items()}}

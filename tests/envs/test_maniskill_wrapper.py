@@ -50,5 +50,5 @@ def test_a_default_wrapper_sees_other_clouds_and_from_dataset_refuses_what_it_ca
         assert len(same) < 0.5 * n  # ManiSkill's base camera: why from_dataset exists
     finally:
         plain.close()
-    with pytest.raises(StampError, match="holds metaworld/reach-v3; PointCloudWrapper wraps ManiSkill envs"):
+    with pytest.raises(StampError, match="reach.h5: metaworld/reach-v3 is not a ManiSkill task; PointCloudWrapper wraps ManiSkill envs"):
         PointCloudWrapper.from_dataset(reach_dataset[0])

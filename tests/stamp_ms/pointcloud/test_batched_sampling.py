@@ -69,3 +69,20 @@ def test_an_empty_crop_names_the_env_and_what_to_do():
     keep[1] = False
     with pytest.raises(PointCloudError, match=r"env\(s\) \[1\].*widen the crop box"):
         batched_farthest_point_sample(t, keep, 16)
+
+
+def test_rows_with_many_few_and_no_points_together_each_get_their_own_sample():
+    """The GPU path's mix: one row with more kept points than N (sampled over its kept points only), one with fewer
+    (repeated), one with none (allowed: num_padded == N flags it), in one call."""
+    pts = clouds(3, 2000, seed=4)
+    t = torch.as_tensor(pts)
+    keep = crop_mask(t, BOX)
+    keep[1, 40:] = False
+    keep[2] = False
+    idx, padded = batched_farthest_point_sample(t, keep, 128, allow_empty=True)
+    for b in (0, 1):
+        kept = np.flatnonzero(keep[b].numpy())
+        ref = make_cloud(pts[b][kept], CropBox((-9, -9, -9), (9, 9, 9)), 128)
+        np.testing.assert_array_equal(idx[b].numpy(), kept[ref.indices])
+        assert padded[b] == ref.num_padded
+    assert padded.tolist()[0] == 0 and 0 < padded.tolist()[1] < 128 and padded.tolist()[2] == 128
