@@ -45,10 +45,11 @@ class EpisodeResult:
 
 @dataclass
 class Recording:
-    """What a rollout video shows: per frame the camera image, the policy's cloud and success so far."""
+    """What a rollout video shows: per frame the camera image, the policy's cloud and state, and success so far."""
 
     rgb: list[np.ndarray] = field(default_factory=list)
     clouds: list[np.ndarray] = field(default_factory=list)
+    agent_pos: list[np.ndarray] = field(default_factory=list)
     success: list[bool] = field(default_factory=list)
 
 
@@ -170,6 +171,7 @@ class EpisodeQueue:
             rec = self.recordings[int(self.slots.episode[e])]
             rec.rgb.append(rgb)
             rec.clouds.append(obs["point_cloud"][e].cpu().numpy().copy())
+            rec.agent_pos.append(obs["agent_pos"][e].cpu().numpy().copy())
             rec.success.append(bool(self.slots.once[e]))
 
     def start(self, envs: list[int], obs: dict[str, torch.Tensor] | None) -> dict[str, torch.Tensor] | None:
