@@ -23,7 +23,7 @@ from datagen.collection import CollectConfig, PartsDir, collect
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from envs import SUITES, suite_class
 from stamp_ms.cli import DefaultsHelpFormatter, fraction, non_negative_float, output_file, positive_int, run_main, seed
-from stamp_ms.data.hdf5_format import demo_keys, open_dataset, say_if_none_held_out, split_masks
+from stamp_ms.data.hdf5_format import demo_keys, open_dataset, read_masks, say_if_none_held_out, split_masks
 from stamp_ms.errors import StampError
 
 
@@ -67,7 +67,7 @@ def check_split(out: Path, valid_fraction: float, split_seed: int) -> None:
     """A complete file is not rewritten; say so when --valid-fraction asks for another split than the one it holds."""
     with open_dataset(out) as f:
         names = demo_keys(f)
-        stored = [n.decode() for n in f["mask/valid"][()]]
+        stored = read_masks(f).get("valid", [])
     wanted = split_masks(names, valid_fraction, split_seed)[1]
     if stored != wanted:
         raise StampError(f"{out} already holds these episodes, with {len(stored)} of {len(names)} demos in mask/valid; "

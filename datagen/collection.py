@@ -13,23 +13,33 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Callable
 
-import h5py
 import numpy as np
 
 from envs import ObsConfig, PointCloudEnv, make_env
 from envs.base import ExpertFailed, StepResult
 from envs.seeding import episode_seed
-from stamp_ms.atomic_files import atomic_path, is_disk_full, write_text_atomic
+from stamp_ms.atomic_files import is_disk_full, write_text_atomic
 from stamp_ms.config_diff import config_differences
-from stamp_ms.data.hdf5_format import Episode, demo_keys, open_dataset, write_dataset, write_episode
+from stamp_ms.data.hdf5_format import (
+    Episode,
+    data_attrs,
+    demo_attrs,
+    demo_group,
+    demo_keys,
+    open_dataset,
+    open_demo_file,
+    write_dataset,
+    write_demo_file,
+)
+from stamp_ms.data.parts_folder import PartsFolder
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.output_lock import exclusive_output
 from stamp_ms.provenance import package_versions, provenance
@@ -145,46 +155,29 @@ class PartsDir:
     """`OUT.parts/`: settings.json, attempt_XXXXXX.h5 (successes) and attempt_XXXXXX.failed (failures)."""
 
     def __init__(self, out: Path) -> None:
-        self.root = out.with_name(out.name + ".parts")
+        self.folder = PartsFolder(out.with_name(out.name + ".parts"), "collection")
+        self.root = self.folder.root
 
     def exists(self) -> bool:
-        return self.root.is_dir()
+        return self.folder.exists()
 
     def open(self, settings: dict[str, Any]) -> None:
-        self.root.mkdir(parents=True, exist_ok=True)
-        for stale in self.root.glob(".tmp-*"):  # leftovers of a killed write
-            stale.unlink()
-        meta = self.root / "settings.json"
-        if meta.exists() and self.done():
-            old = migrated(json.loads(meta.read_text()))
-            diffs = config_differences(old, settings)
-            if diffs:
-                raise DatasetError(
-                    f"{self.root} holds a resumable collection made with other settings:\n  "
-                    + "\n  ".join(diffs)
-                    + f"\nRun the original command to finish it, choose another --out, or delete {self.root}."
-                )
-        else:  # new, or nothing finished yet: nothing to protect
-            write_text_atomic(meta, json.dumps(settings, indent=2))
+        self.folder.open(settings, migrate=migrated)
 
     def success_path(self, attempt: int) -> Path:
-        return self.root / f"attempt_{attempt:06d}.h5"
+        return self.folder.path(f"attempt_{attempt:06d}.h5")
 
     def failed_path(self, attempt: int) -> Path:
-        return self.root / f"attempt_{attempt:06d}.failed"
+        return self.folder.path(f"attempt_{attempt:06d}.failed")
 
     def done(self) -> dict[int, bool]:
-        out: dict[int, bool] = {}
-        for p in self.root.glob("attempt_*"):
-            j = int(p.name.split("_")[1].split(".")[0])
-            out[j] = p.suffix == ".h5"
-        return out
+        """Each finished attempt and whether it succeeded."""
+        return {int(p.name.split("_")[1].split(".")[0]): p.suffix == ".h5" for p in self.folder.parts("attempt_*")}
 
     def save(self, ep: Episode) -> None:
         j = int(ep.attrs["attempt"])
         if ep.attrs["success"]:
-            with atomic_path(self.success_path(j)) as tmp, h5py.File(tmp, "w") as f:
-                write_episode(f.create_group("demo"), ep)
+            write_demo_file(self.success_path(j), ep)
         else:
             failed = {"attempt": j, "seed": ep.attrs["seed"]}
             if ep.attrs.get("expert_failure"):
@@ -192,7 +185,7 @@ class PartsDir:
             write_text_atomic(self.failed_path(j), json.dumps(failed))
 
     def remove(self) -> None:
-        shutil.rmtree(self.root)
+        self.folder.remove()
 
 
 # ---- workers --------------------------------------------------------------
@@ -245,8 +238,8 @@ def existing_attempts(out: Path, settings: dict[str, Any]) -> dict[int, bool]:
     if not out.exists():
         return {}
     with open_dataset(out) as f:
-        old = migrated(json.loads(f["data"].attrs["config"]))
-        diffs = config_differences(old, settings)
+        attrs = data_attrs(f)
+        diffs = config_differences(migrated(attrs["config"]), settings)
         if diffs:
             raise DatasetError(
                 f"{out} already exists and was made with other settings:\n  "
@@ -255,9 +248,9 @@ def existing_attempts(out: Path, settings: dict[str, Any]) -> dict[int, bool]:
                 "made before the table-free default crop: --obs-preset with-table), choose another --out, "
                 "or delete the file to re-collect."
             )
-        done = {int(f[f"data/{k}"].attrs["attempt"]): True for k in demo_keys(f)}
-        for j in json.loads(f["data"].attrs.get("attempts_failed", "[]")):
-            done[int(j)] = False
+        done = {int(demo_attrs(demo_group(f, k))["attempt"]): True for k in demo_keys(f)}
+    for j in attrs.get("attempts_failed", []):
+        done[int(j)] = False
     return done
 
 
@@ -397,35 +390,23 @@ def _assemble(
     valid_fraction: float,
     command: str,
 ) -> None:
-    old = h5py.File(out, "r") if out.exists() else None
-    handles: list[h5py.File] = []
-    try:
-        by_attempt = {int(old[f"data/{k}"].attrs["attempt"]): old[f"data/{k}"] for k in demo_keys(old)} if old else {}
-
-        def sources():
-            for j in kept:
-                if j in by_attempt:
-                    yield by_attempt[j]
-                else:
-                    h = h5py.File(parts.success_path(j), "r")
-                    handles.append(h)
-                    yield h["demo"]
-
-        if kept[0] in by_attempt:
-            first_attrs = dict(by_attempt[kept[0]].attrs)
-        else:
-            with h5py.File(parts.success_path(kept[0]), "r") as h:
-                first_attrs = dict(h["demo"].attrs)
-        camera, env_args = json.loads(first_attrs["camera"]), json.loads(first_attrs["env_args"])
+    """Write `out` from the kept attempts: those of the file there already, copied from it, and the new parts."""
+    with ExitStack() as stack:
+        old = stack.enter_context(open_dataset(out)) if out.exists() else None
+        by_attempt = {int(demo_attrs(g)["attempt"]): g for g in (demo_group(old, k) for k in demo_keys(old))} if old else {}
+        sources = [by_attempt[j] if j in by_attempt else parts.success_path(j) for j in kept]
+        with ExitStack() as first_part:
+            first = sources[0] if kept[0] in by_attempt else first_part.enter_context(open_demo_file(sources[0]))
+            first_attrs = demo_attrs(first)
         write_dataset(
             out,
-            sources(),
+            sources,
             suite=cfg.suite,
             task=cfg.task,
-            env_args=env_args,
+            env_args=first_attrs["env_args"],
             config=cfg.to_dict(),
             extra={
-                "camera": camera,
+                "camera": first_attrs["camera"],
                 "crop_box": {"low": list(cfg.obs.crop_low), "high": list(cfg.obs.crop_high)},
                 "num_points": cfg.obs.num_points,
                 "attempts_failed": failed,
@@ -435,8 +416,3 @@ def _assemble(
             valid_fraction=valid_fraction,
             split_seed=cfg.seed,
         )
-    finally:
-        for h in handles:
-            h.close()
-        if old is not None:
-            old.close()

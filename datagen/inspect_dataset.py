@@ -13,8 +13,19 @@ from pathlib import Path
 import numpy as np
 
 from stamp_ms.cli import DefaultsHelpFormatter, input_file, non_negative_int, output_file, positive_int, run_main
-from stamp_ms.data.hdf5_format import decode_attr, demo_keys, open_dataset, read_array
-from stamp_ms.errors import DatasetError
+from stamp_ms.data.hdf5_format import (
+    data_attrs,
+    demo_at,
+    demo_attrs,
+    demo_group,
+    demo_keys,
+    has_array,
+    num_samples,
+    obs_keys,
+    open_dataset,
+    read_array,
+    read_masks,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,29 +46,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 def summarize(path: Path) -> dict:
     with open_dataset(path) as f:
-        data = f["data"]
         keys = demo_keys(f)
-        meta = {k: decode_attr(v) for k, v in data.attrs.items()}
+        meta = data_attrs(f)
         demos = []
         ranges: dict[str, list] = {}
         shapes: dict[str, tuple] = {}
         for k in keys:
-            g = data[k]
+            g = demo_group(f, k)
+            a = demo_attrs(g)
             demos.append({
                 "demo": k,
-                "length": int(g.attrs["num_samples"]),
-                "success": bool(g.attrs["success"]) if "success" in g.attrs else None,
-                "success_step": int(g.attrs.get("success_step", -1)),
-                "padded_frames": int(g.attrs.get("padded_frames", 0)),
+                "length": int(a["num_samples"]),
+                "success": bool(a["success"]) if "success" in a else None,
+                "success_step": int(a.get("success_step", -1)),
+                "padded_frames": int(a.get("padded_frames", 0)),
             })
-            names = ["actions", "rewards", *(f"obs/{o}" for o in g.get("obs", {}))] + (["states"] if "states" in g else [])
+            names = ["actions", "rewards", *(f"obs/{o}" for o in obs_keys(g))] + (["states"] if has_array(g, "states") else [])
             for name in names:
                 a = read_array(g, name, finite=True)  # a missing, unreadable or NaN array: named, with what to do
                 shapes[name] = (shapes.get(name, (0,))[0] + a.shape[0], *a.shape[1:])
                 lo, hi = float(a.min()), float(a.max())
                 old = ranges.get(name, [lo, hi])
                 ranges[name] = [min(old[0], lo), max(old[1], hi)]
-        masks = {m: len(f[f"mask/{m}"]) for m in f["mask"]} if "mask" in f else {}
+        masks = {m: len(names) for m, names in read_masks(f).items()}
     return {
         "file": str(path),
         "format": meta.get("stamp_ms_format"),
@@ -96,17 +107,14 @@ def render(path: Path, demo: int, n_frames: int, out: Path) -> None:
     from stamp_ms.pointcloud.figures import plot_clouds
 
     with open_dataset(path) as f:
-        keys = demo_keys(f)
-        if not 0 <= demo < len(keys):
-            raise DatasetError(f"{path} has demos 0..{len(keys) - 1}; there is no demo {demo}")
-        g = f[f"data/{keys[demo]}"]
-        T = int(g.attrs["num_samples"])
+        name, g = demo_at(f, demo)
+        T = num_samples(g)
         ts = np.unique(np.linspace(0, T - 1, max(1, n_frames)).round().astype(int))
         clouds = [read_array(g, "obs/point_cloud", t) for t in ts]
-        colors = [read_array(g, "obs/point_rgb", t) for t in ts] if "obs/point_rgb" in g else None
-        task = f["data"].attrs.get("task", "")
+        colors = [read_array(g, "obs/point_rgb", t) for t in ts] if has_array(g, "obs/point_rgb") else None
+        task = data_attrs(f).get("task", "")
     out.parent.mkdir(parents=True, exist_ok=True)
-    plot_clouds(clouds, [f"t = {t}" for t in ts], out, colors=colors, suptitle=f"{task} {keys[demo]} ({len(clouds[0])} points)")
+    plot_clouds(clouds, [f"t = {t}" for t in ts], out, colors=colors, suptitle=f"{task} {name} ({len(clouds[0])} points)")
     print(f"wrote {out}")
 
 

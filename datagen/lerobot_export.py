@@ -28,7 +28,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stamp_ms.atomic_files import atomic_dir, write_failure
-from stamp_ms.data.hdf5_format import DatasetInfo, decode_attr, demo_keys, open_dataset, read_array, read_info
+from stamp_ms.data.hdf5_format import (
+    DatasetInfo,
+    array_shape,
+    demo_attrs,
+    demo_group,
+    demo_keys,
+    has_array,
+    open_dataset,
+    read_array,
+    read_info,
+    read_masks,
+)
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.provenance import provenance
 
@@ -74,7 +85,7 @@ def export_lerobot(src: Path, out: Path, fps: int | None = None, data_files_size
             names = demo_keys(f)
             if not names:
                 raise DatasetError(f"{src} holds no demos; there is nothing to export")
-            features = _features(f["data"][names[0]], src)
+            features = _features(demo_group(f, names[0]), src)
             episodes, stats, demos = _write_data(tmp, f, names, features, info.task, fps, data_files_size_in_mb)
             _write_meta(tmp, info, f, features, fps, data_files_size_in_mb, episodes, stats, demos)
     except OSError as e:
@@ -91,14 +102,14 @@ def _features(demo: h5py.Group, src: Path) -> dict[str, dict[str, Any]]:
     """The columns this file gives, with LeRobot's dtype / shape / names, from its first demo."""
     features = {}
     for column, key, dtype in _COLUMNS:
-        if column in _OPTIONAL and key not in demo:
+        if column in _OPTIONAL and not has_array(demo, key):
             continue
         shape = list(read_array(demo, key, np.s_[:1]).shape[1:]) or [1]  # a missing array: the DatasetError naming it
         prefix = column.rsplit(".", 1)[-1]
         names = _AXES.get(column) or (None if shape == [1] else [f"{prefix}_{i}" for i in range(shape[0])])
         features[column] = {"dtype": dtype, "shape": shape, "names": names}
     if len(features["observation.point_cloud"]["shape"]) != 2 or features["observation.point_cloud"]["shape"][1] != 3:
-        raise DatasetError(f"{src}: obs/point_cloud has shape {demo['obs/point_cloud'].shape}; expected (T, N, 3)")
+        raise DatasetError(f"{src}: obs/point_cloud has shape {array_shape(demo, 'obs/point_cloud')}; expected (T, N, 3)")
     return {**features, **_INDEX_FEATURES}
 
 
@@ -140,7 +151,7 @@ def _write_data(root: Path, f: h5py.File, names: list[str], features: dict[str, 
     writer, chunk, file, file_bytes, start = None, 0, 0, 0, 0
     try:
         for ep, name in enumerate(names):
-            demo = f["data"][name]
+            demo = demo_group(f, name)
             values = {c: read_array(demo, key, finite=True).astype(dtype, copy=False)
                       for c, key, dtype in _COLUMNS if c in features}
             shapes = {c: list(v.shape[1:]) or [1] for c, v in values.items()}
@@ -172,7 +183,7 @@ def _write_data(root: Path, f: h5py.File, names: list[str], features: dict[str, 
                              "dataset_from_index": start, "dataset_to_index": start + t,
                              **{f"stats/{c}/{k}": v.tolist() for c, s in stats.items() for k, v in s.items()},
                              "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
-            demos.append({"demo": name, **{k: decode_attr(v) for k, v in demo.attrs.items() if k != "num_samples"}})
+            demos.append({"demo": name, **{k: v for k, v in demo_attrs(demo).items() if k != "num_samples"}})
             start += t
     finally:
         if writer is not None:
@@ -191,8 +202,7 @@ def _write_meta(root: Path, info: DatasetInfo, f: h5py.File, features: dict[str,
     serialised = {c: {k: v.tolist() for k, v in s.items()} for c, s in stats.items()}
     (meta / "stats.json").write_text(json.dumps(serialised, indent=2))
     index = {d["demo"]: i for i, d in enumerate(demos)}
-    masks = {split: [index[n.decode()] for n in f[f"mask/{split}"][()] if n.decode() in index]
-             for split in ("train", "valid") if f"mask/{split}" in f}
+    masks = {split: [index[n] for n in names if n in index] for split, names in read_masks(f).items()}
     stamp_ms = {"format_version": info.format_version, "source": str(Path(info.path).resolve()), "suite": info.suite,
                 "task": info.task, "env_args": info.env_args, "config": info.config, **info.extra,
                 "fps_source": f"{info.suite}'s control rate" if SUITE_FPS.get(info.suite) == fps else "given (--fps)",

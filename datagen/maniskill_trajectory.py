@@ -19,7 +19,17 @@ import numpy as np
 from datagen.collection import CollectConfig
 from envs import ObsConfig, PointCloudEnv, make_env, suite_class
 from stamp_ms.atomic_files import atomic_path, write_json_atomic
-from stamp_ms.data.hdf5_format import Episode, decode_attr, demo_keys, open_dataset, write_dataset
+from stamp_ms.data.hdf5_format import (
+    Episode,
+    data_attrs,
+    demo_attrs,
+    demo_group,
+    demo_keys,
+    has_states,
+    open_dataset,
+    read_array,
+    write_dataset,
+)
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.provenance import package_versions, provenance
 
@@ -204,15 +214,15 @@ def _step_flags(sim: gym.Env, seed: int, states: np.ndarray, actions: np.ndarray
 def _write_trajectory(group: h5py.Group, episode_id: int, demo: h5py.Group, layout: list[tuple[str, int]], sim: gym.Env) -> dict[str, Any]:
     """One demo as RecordEpisode's traj_K with obs_mode "none" (a replay with -o MODE renders observations); returns
     its entry of the .json's episodes."""
-    record = decode_attr(demo.attrs["episode_record"])
-    states = np.vstack([demo["states"][()], demo["final_state"][()][None]]).astype(np.float32)  # T+1, as ManiSkill's
-    actions = demo["actions"][()]
+    record = demo_attrs(demo)["episode_record"]
+    states = np.vstack([read_array(demo, "states"), read_array(demo, "final_state")[None]]).astype(np.float32)  # T+1, as ManiSkill's
+    actions = read_array(demo, "actions")
     flags = _step_flags(sim, record["episode_seed"], states, actions)
     group.create_group("obs")
     group.create_dataset("actions", data=actions, dtype=np.float32)
     for k, v in flags.items():
         group.create_dataset(k, data=v, dtype=bool)
-    group.create_dataset("rewards", data=demo["rewards"][()], dtype=np.float32)
+    group.create_dataset("rewards", data=read_array(demo, "rewards"), dtype=np.float32)
     env_states = group.create_group("env_states", track_order=True)
     for kind in dict.fromkeys(name.split("/", 1)[0] for name, _ in layout):
         env_states.create_group(kind, track_order=True)
@@ -227,12 +237,12 @@ def _write_trajectory(group: h5py.Group, episode_id: int, demo: h5py.Group, layo
 
 def _exportable(f: h5py.File, src: Path) -> tuple[dict[str, Any], list[h5py.Group]]:
     """The file's attributes and demos, refused unless it is a ManiSkill dataset whose demos all have states."""
-    attrs = {k: decode_attr(v) for k, v in f["data"].attrs.items()}
+    attrs = data_attrs(f)
     if attrs["suite"] != "maniskill":
         raise DatasetError(f"{src} is a {attrs['suite']} dataset; only ManiSkill datasets (datagen/collect.py --suite "
                            "maniskill, or convert.py --from maniskill) convert to ManiSkill's trajectory format")
-    demos = [f[f"data/{k}"] for k in demo_keys(f)]
-    unfit = [g.name for g in demos if not {"states", "final_state"} <= set(g) or "episode_record" not in g.attrs]
+    demos = [demo_group(f, k) for k in demo_keys(f)]
+    unfit = [g.name for g in demos if not has_states(g, with_final=True)]
     if not demos or unfit or "state_layout" not in attrs["env_args"]:
         raise DatasetError(f"{src} has no demos with simulator states ({', '.join(unfit) or 'no state_layout'}), which "
                            "ManiSkill trajectories hold. Collect the demos with datagen/collect.py --suite maniskill")
@@ -269,7 +279,7 @@ def export_maniskill(src: Path, out: Path) -> int:
             max_steps = gym_utils.find_max_episode_steps_value(sim)
         finally:
             sim.close()
-        expert = decode_attr(demos[0].attrs.get("expert", "unknown"))
+        expert = demo_attrs(demos[0]).get("expert", "unknown")
     write_json_atomic(json_path, {
         "env_info": {"env_id": task, "env_kwargs": env_kwargs, "max_episode_steps": max_steps},
         "commit_info": None,

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import shlex
 import sys
 import time
@@ -22,18 +21,32 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from datagen.collect import check_output_path
-from datagen.collection import CollectConfig, PartsDir
+from datagen.collection import CollectConfig
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from envs import ObsConfig, PointCloudEnv, make_env, suite_class
-from stamp_ms.atomic_files import atomic_path, is_disk_full
+from stamp_ms.atomic_files import is_disk_full
 from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_file, run_main
 from stamp_ms.config_diff import config_differences
-from stamp_ms.data.hdf5_format import _put, decode_attr, demo_keys, open_dataset, read_array, write_dataset
+from stamp_ms.data.hdf5_format import (
+    data_attrs,
+    demo_attrs,
+    demo_group,
+    demo_keys,
+    has_states,
+    num_samples,
+    obs_keys,
+    open_dataset,
+    open_demo_file,
+    read_array,
+    read_masks,
+    write_dataset,
+    write_demo_copy,
+)
+from stamp_ms.data.parts_folder import PartsFolder
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.output_lock import exclusive_output
 from stamp_ms.provenance import package_versions, provenance
@@ -66,11 +79,11 @@ class Source:
 def read_source(path: Path) -> Source:
     """The input file, refused with what to do when it cannot be reclouded."""
     with open_dataset(path) as f:
-        attrs = {k: decode_attr(v) for k, v in f["data"].attrs.items()}
+        attrs = data_attrs(f)
         demos = demo_keys(f)
         if not demos:
             raise DatasetError(f"{path} holds no demos; there is nothing to recloud")
-        stateless = [k for k in demos if "states" not in f[f"data/{k}"] or "episode_record" not in f[f"data/{k}"].attrs]
+        stateless = [k for k in demos if not has_states(demo_group(f, k))]
         if stateless:
             origin = attrs.get("config", {}).get("source") if isinstance(attrs.get("config"), dict) else None
             made = f" (it was converted from {origin})" if origin else ""
@@ -79,7 +92,7 @@ def read_source(path: Path) -> Source:
                 "episode_record). Only files made by datagen/collect.py (or convert.py --from maniskill) store them; "
                 "collect the task again with the new observation options instead."
             )
-        steps = sum(int(f[f"data/{k}"].attrs["num_samples"]) for k in demos)
+        steps = sum(num_samples(demo_group(f, k)) for k in demos)
     try:
         cfg = CollectConfig.from_dict(attrs["config"])
     except (KeyError, TypeError, ValueError) as e:
@@ -102,17 +115,28 @@ def recloud_settings(src: Source, obs: ObsConfig) -> dict[str, Any]:
 # ---- the parts directory ----------------------------------------------------
 
 
-class RecloudParts(PartsDir):
+class RecloudParts:
     """`OUT.recloud-parts/`: settings.json and demo_XXXXXX.h5, one per finished demo of the input."""
 
     def __init__(self, out: Path) -> None:
-        self.root = out.with_name(out.name + ".recloud-parts")
+        self.folder = PartsFolder(out.with_name(out.name + ".recloud-parts"), "recloud")
+        self.root = self.folder.root
+
+    def exists(self) -> bool:
+        return self.folder.exists()
+
+    def open(self, settings: dict[str, Any]) -> None:
+        self.folder.open(settings)
 
     def demo_path(self, index: int) -> Path:
-        return self.root / f"demo_{index:06d}.h5"
+        return self.folder.path(f"demo_{index:06d}.h5")
 
-    def done(self) -> dict[int, bool]:
-        return {int(p.stem.split("_")[1]): True for p in self.root.glob("demo_*.h5")}
+    def done(self) -> set[int]:
+        """The indices of the input's demos that are finished."""
+        return {int(p.stem.split("_")[1]) for p in self.folder.parts("demo_*.h5")}
+
+    def remove(self) -> None:
+        self.folder.remove()
 
 
 # ---- one demo ---------------------------------------------------------------
@@ -131,11 +155,11 @@ def _mismatch(path: Path, demo: str, key: str, t: int, new: np.ndarray, old: np.
 def recloud_demo(env: PointCloudEnv, src: Source, index: int, parts: RecloudParts) -> tuple[int, int]:
     """Render demo `index` of the source from its states into its part file; returns (steps, padded frames)."""
     name = src.demos[index]
-    with h5py.File(src.path, "r") as f:
-        g = f[f"data/{name}"]
+    with open_dataset(src.path) as f:
+        g = demo_group(f, name)
         states = read_array(g, "states")
-        stored = {k: read_array(g, f"obs/{k}") for k in CHECKED_OBS_KEYS if k in g["obs"]}
-        record = decode_attr(g.attrs["episode_record"])
+        stored = {k: read_array(g, f"obs/{k}") for k in CHECKED_OBS_KEYS if k in obs_keys(g)}
+        record = demo_attrs(g)["episode_record"]
         env.reset_to(record, states[0])
         frames: dict[str, list[np.ndarray]] = {}
         padded = []
@@ -148,24 +172,10 @@ def recloud_demo(env: PointCloudEnv, src: Source, index: int, parts: RecloudPart
                 if k in obs:
                     frames.setdefault(k, []).append(obs[k])
             padded.append(int(obs["num_padded"]))
-        camera = env.camera_pose().to_dict()
-        with atomic_path(parts.demo_path(index)) as tmp, h5py.File(tmp, "w") as out:
-            demo = out.create_group("demo")
-            for k, v in g.attrs.items():
-                demo.attrs[k] = v
-            for k in g:
-                if k != "obs":
-                    f.copy(g[k], demo, name=k)
-            new_obs = demo.create_group("obs")
-            for k in g["obs"]:
-                if k not in NEW_OBS_KEYS:
-                    f.copy(g[f"obs/{k}"], new_obs, name=k)
-            for k, v in frames.items():
-                _put(new_obs, k, np.stack(v))
-            p = np.asarray(padded)
-            demo.attrs["camera"] = json.dumps(camera)
-            demo.attrs["padded_frames"] = int((p > 0).sum())
-            demo.attrs["max_padded_points"] = int(p.max())
+        p = np.asarray(padded)
+        write_demo_copy(parts.demo_path(index), g, {k: np.stack(v) for k, v in frames.items()},
+                        {"camera": env.camera_pose().to_dict(), "padded_frames": int((p > 0).sum()),
+                         "max_padded_points": int(p.max())}, drop=NEW_OBS_KEYS)  # stored rgb without --rgb: dropped
     return len(states), int((p > 0).sum())
 
 
@@ -188,7 +198,7 @@ def existing_output(out: Path, settings: dict[str, Any], src: Source) -> bool:
     if not out.exists():
         return False
     with open_dataset(out) as f:
-        a = {k: decode_attr(v) for k, v in f["data"].attrs.items()}
+        a = data_attrs(f)
     made = a.get("recloud", {}) if isinstance(a.get("recloud"), dict) else {}
     if not made:
         raise DatasetError(f"{out} already exists and is not a recloud of {src.path}; it was left untouched. "
@@ -239,7 +249,7 @@ def _recloud(src: Source, obs: ObsConfig, out: Path, command: str,
                 n, p = recloud_demo(env, src, i, parts)
                 steps += n
                 padded += p
-                done[i] = True
+                done.add(i)
                 if progress:
                     progress(len(done), len(src.demos))
         finally:
@@ -251,56 +261,45 @@ def _recloud(src: Source, obs: ObsConfig, out: Path, command: str,
 
 
 def _assemble(src: Source, obs: ObsConfig, out: Path, parts: RecloudParts, command: str) -> None:
-    handles = [h5py.File(parts.demo_path(i), "r") for i in range(len(src.demos))]
-    try:
-        with h5py.File(src.path, "r") as f:
-            masks = {m: [n.decode() for n in f[f"mask/{m}"][()]] for m in ("train", "valid") if f"mask/{m}" in f}
-        new_cfg = CollectConfig(src.cfg.suite, src.cfg.task, obs, src.cfg.max_steps, src.cfg.seed, src.cfg.env_options)
-        cfg = {**src.attrs["config"], **new_cfg.to_dict()}  # keys the source added (a converted file's source) stay
-        a = src.attrs
-        made = {
-            "source": str(src.path.resolve()),
-            "source_sha256": src.sha256,
-            "source_command": a.get("command", ""),
-            "source_created": a.get("created", ""),
-            "source_obs": a["config"].get("obs"),
-            "source_package_versions": a.get("package_versions", {}),
-        }
-        carried = {k: v for k, v in a.items() if k not in {"total", "env_args", "stamp_ms_format", "suite", "task", "config",
-                                                            "camera", "crop_box", "num_points", "package_versions",
-                                                            "command", "created", "recloud"}}
-        first = handles[0]["demo"].attrs
-        with atomic_path(out) as tmp:  # OUT appears only complete, with the source's own split
-            write_dataset(
-                tmp,
-                (h["demo"] for h in handles),
-                suite=a["suite"],
-                task=a["task"],
-                env_args=a["env_args"],
-                config=cfg,
-                extra={
-                    **carried,  # attempts_failed and whatever else the source recorded
-                    "camera": json.loads(first["camera"]),
-                    "crop_box": {"low": list(obs.crop_low), "high": list(obs.crop_high)},
-                    "num_points": obs.num_points,
-                    "package_versions": package_versions(),
-                    "recloud": made,
-                    **provenance(command),
-                },
-            )
-            _copy_masks(tmp, masks)
-    finally:
-        for h in handles:
-            h.close()
-
-
-def _copy_masks(path: Path, masks: dict[str, list[str]]) -> None:
-    """Keep the source's train/valid split (the demo names are the same, in the same order)."""
-    with h5py.File(path, "r+") as f:
-        for m, names in masks.items():
-            del f[f"mask/{m}"]
-            f["mask"].create_dataset(m, data=np.array(names, dtype="S"))
-        f.flush()
+    """Write `out` from the parts: the source's demos with their new clouds, its own split, its settings with the new
+    observation options, and where it came from."""
+    with open_dataset(src.path) as f:
+        masks = read_masks(f)
+    new_cfg = CollectConfig(src.cfg.suite, src.cfg.task, obs, src.cfg.max_steps, src.cfg.seed, src.cfg.env_options)
+    cfg = {**src.attrs["config"], **new_cfg.to_dict()}  # keys the source added (a converted file's source) stay
+    a = src.attrs
+    made = {
+        "source": str(src.path.resolve()),
+        "source_sha256": src.sha256,
+        "source_command": a.get("command", ""),
+        "source_created": a.get("created", ""),
+        "source_obs": a["config"].get("obs"),
+        "source_package_versions": a.get("package_versions", {}),
+    }
+    carried = {k: v for k, v in a.items() if k not in {"total", "env_args", "stamp_ms_format", "suite", "task", "config",
+                                                        "camera", "crop_box", "num_points", "package_versions",
+                                                        "command", "created", "recloud"}}
+    paths = [parts.demo_path(i) for i in range(len(src.demos))]
+    with open_demo_file(paths[0]) as first:
+        camera = demo_attrs(first)["camera"]
+    write_dataset(  # OUT appears only complete, with the source's own split
+        out,
+        paths,
+        suite=a["suite"],
+        task=a["task"],
+        env_args=a["env_args"],
+        config=cfg,
+        extra={
+            **carried,  # attempts_failed and whatever else the source recorded
+            "camera": camera,
+            "crop_box": {"low": list(obs.crop_low), "high": list(obs.crop_high)},
+            "num_points": obs.num_points,
+            "package_versions": package_versions(),
+            "recloud": made,
+            **provenance(command),
+        },
+        masks=masks,
+    )
 
 
 # ---- command line -----------------------------------------------------------

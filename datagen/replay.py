@@ -16,14 +16,13 @@ centimetres for clouds that agree to millimetres.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
 
 from datagen.collection import CollectConfig
 from envs import make_env
-from stamp_ms.data.hdf5_format import demo_keys, open_dataset, read_array
+from stamp_ms.data.hdf5_format import data_attrs, demo_at, demo_attrs, has_states, open_dataset, read_array
 from stamp_ms.errors import DatasetError
 
 
@@ -63,17 +62,15 @@ def cloud_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 def replay_demo(path: str, demo: int, by_states: bool = False) -> ReplayReport:
     with open_dataset(path) as f:
-        keys = demo_keys(f)
-        if not 0 <= demo < len(keys):
-            raise DatasetError(f"{path} has demos 0..{len(keys) - 1}; there is no demo {demo}")
-        g = f[f"data/{keys[demo]}"]
-        if "states" not in g or "episode_record" not in g.attrs:
-            raise DatasetError(f"{keys[demo]} has no stored simulator states (a converted dataset?); it cannot be replayed")
-        cfg = CollectConfig.from_dict(json.loads(f["data"].attrs["config"]))
-        record = json.loads(g.attrs["episode_record"])
+        name, g = demo_at(f, demo)
+        if not has_states(g):
+            raise DatasetError(f"{name} has no stored simulator states (a converted dataset?); it cannot be replayed")
+        cfg = CollectConfig.from_dict(data_attrs(f)["config"])
+        attrs = demo_attrs(g)
+        record = attrs["episode_record"]
         actions, states = read_array(g, "actions"), read_array(g, "states")
         clouds = read_array(g, "obs/point_cloud")
-        success_stored = bool(g.attrs["success"])
+        success_stored = bool(attrs["success"])
     env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
     try:
         obs = env.reset_to(record, states[0])
@@ -94,5 +91,5 @@ def replay_demo(path: str, demo: int, by_states: bool = False) -> ReplayReport:
                 obs = result.obs
     finally:
         env.close()
-    return ReplayReport(keys[demo], len(actions), success_stored, success_stored if by_states else success, float(drift.max()),
+    return ReplayReport(name, len(actions), success_stored, success_stored if by_states else success, float(drift.max()),
                         float(drift[-1]), float(cloud_drift.max()), identical, by_states)

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stamp_ms.checkpoint import policy_from_checkpoint  # noqa: E402
 from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_file, positive_int, run_main  # noqa: E402
-from stamp_ms.data.hdf5_format import demo_keys, open_dataset, read_array  # noqa: E402
+from stamp_ms.data.hdf5_format import demo_group, demo_keys, open_dataset, read_array  # noqa: E402
 from train.rollout.evaluation import RolloutEvaluator, rollout_spec  # noqa: E402
 
 
@@ -41,7 +41,7 @@ def rollout_hand_paths(ckpt: Path, episodes: int, seed: int = 0) -> tuple[list[n
 
 def demo_hand_paths(data: Path) -> list[np.ndarray]:
     with open_dataset(data) as f:
-        return [read_array(f[f"data/{k}"], "obs/agent_pos")[:, :3] for k in demo_keys(f)]
+        return [read_array(demo_group(f, k), "obs/agent_pos")[:, :3] for k in demo_keys(f)]
 
 
 def draw(demos: list[np.ndarray], runs: dict[str, tuple[list[np.ndarray], list[bool]]], out: Path, title: str) -> None:

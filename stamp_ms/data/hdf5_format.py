@@ -7,7 +7,9 @@
     mask/train, mask/valid  demo names
 
 Files are written to a temporary name and renamed into place, so a reader
-never sees a half-written file.
+never sees a half-written file. This module is the only one that knows the layout: the others read and
+write through its functions (data_attrs, demo_group, read_masks, read_array, write_dataset, the one-demo
+part files), so a change of layout is a change here.
 """
 
 from __future__ import annotations
@@ -16,9 +18,10 @@ import json
 import os
 import re
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import h5py
 import numpy as np
@@ -130,11 +133,7 @@ def read_array(demo: h5py.Group, key: str, sel: Any = (), *, finite: bool = Fals
     DatasetError naming the file, the demo and the array instead of a KeyError or h5py's bare OSError: a missing
     array (an incomplete demo), a chunk that no longer decompresses and, with `finite`, NaN/inf values (which
     would train a NaN model). Names are looked up only on an error: this sits on the training read path."""
-    try:
-        ds = demo[key]
-    except KeyError:
-        have = sorted(k for k in demo if k != "obs") + [f"obs/{k}" for k in demo.get("obs", {})]
-        raise _demo_error(demo, f"has no {key} (it has {', '.join(have) or 'no arrays'}); the demo is incomplete") from None
+    ds = read_dataset(demo, key)
     try:
         arr = ds[sel]
     except OSError as e:  # "Can't synchronously read data (filter returned failure during read)" and kin
@@ -146,6 +145,15 @@ def read_array(demo: h5py.Group, key: str, sel: Any = (), *, finite: bool = Fals
             first = f" (first at step {int(np.argwhere(bad)[0][0])})" if whole else ""
             raise _demo_error(demo, f"holds NaN/inf values{first}; training on them gives a NaN model", key)
     return arr
+
+
+def read_dataset(demo: h5py.Group, key: str) -> h5py.Dataset:
+    """The array `demo[key]` unread (for slicing or its shape); a missing one is a DatasetError that says what is there."""
+    try:
+        return demo[key]
+    except KeyError:
+        have = sorted(k for k in demo if k != "obs") + [f"obs/{k}" for k in demo.get("obs", {})]
+        raise _demo_error(demo, f"has no {key} (it has {', '.join(have) or 'no arrays'}); the demo is incomplete") from None
 
 
 def _demo_error(demo: h5py.Group, problem: str, key: str | None = None) -> DatasetError:
@@ -166,6 +174,63 @@ def read_episode(group: h5py.Group, keys: Iterable[str] | None = None) -> Episod
         obs={k: read_array(group, f"obs/{k}") for k in obs_keys},
         attrs={k: decode_attr(v) for k, v in group.attrs.items()},
     )
+
+
+def data_attrs(f: h5py.File) -> dict[str, Any]:
+    """The file's own attributes (suite, task, config, env_args, provenance, ...), decoded."""
+    return {k: decode_attr(v) for k, v in f["data"].attrs.items()}
+
+
+def demo_attrs(demo: h5py.Group) -> dict[str, Any]:
+    """A demo's attributes (num_samples, seed, success, episode_record, ...), decoded."""
+    return {k: decode_attr(v) for k, v in demo.attrs.items()}
+
+
+def demo_group(f: h5py.File, name: str) -> h5py.Group:
+    """The group of demo `name` (e.g. "demo_3")."""
+    try:
+        return f["data"][name]
+    except KeyError:
+        raise DatasetError(f"{f.filename} has no demo {name}; it has {', '.join(demo_keys(f)) or 'none'}") from None
+
+
+def demo_at(f: h5py.File, index: int) -> tuple[str, h5py.Group]:
+    """The name and group of the `index`-th demo in numeric order, refused with the range there is."""
+    keys = demo_keys(f)
+    if not 0 <= index < len(keys):
+        raise DatasetError(f"{f.filename} has demos 0..{len(keys) - 1}; there is no demo {index}")
+    return keys[index], f["data"][keys[index]]
+
+
+def obs_keys(demo: h5py.Group) -> list[str]:
+    """The observation arrays a demo stores (point_cloud, agent_pos, ...)."""
+    return list(demo.get("obs", {}).keys())
+
+
+def has_array(demo: h5py.Group, key: str) -> bool:
+    """Whether the demo stores `key` ("states", "obs/point_rgb", ...)."""
+    return key in demo
+
+
+def array_shape(demo: h5py.Group, key: str) -> tuple[int, ...]:
+    """The shape of `demo[key]`, without reading it."""
+    return tuple(read_dataset(demo, key).shape)
+
+
+def has_states(demo: h5py.Group, *, with_final: bool = False) -> bool:
+    """Whether the demo stores what restores its simulator: the states and the episode record of its reset (and, with
+    `with_final`, the state after its last action, which ManiSkill's trajectories hold)."""
+    return "states" in demo and "episode_record" in demo.attrs and (not with_final or "final_state" in demo)
+
+
+def num_samples(demo: h5py.Group) -> int:
+    return int(demo.attrs["num_samples"])
+
+
+def read_masks(f: h5py.File) -> dict[str, list[str]]:
+    """The train/valid split, as demo names (a file without one has none)."""
+    return {m: [n.decode() if isinstance(n, bytes) else str(n) for n in f[f"mask/{m}"][()]]
+            for m in ("train", "valid") if f"mask/{m}" in f}
 
 
 def demo_keys(f: h5py.File) -> list[str]:
@@ -197,7 +262,7 @@ def open_dataset(path: str | os.PathLike) -> h5py.File:
 
 def read_info(path: str | os.PathLike) -> DatasetInfo:
     with open_dataset(path) as f:
-        a = {k: decode_attr(v) for k, v in f["data"].attrs.items()}
+        a = data_attrs(f)
         n = len(demo_keys(f))
     known = {"stamp_ms_format", "suite", "task", "env_args", "config", "total"}
     return DatasetInfo(
@@ -262,9 +327,48 @@ def say_if_none_held_out(path: str | os.PathLike, valid_fraction: float) -> None
           + " or a larger --valid-fraction to hold one out.", file=sys.stderr)
 
 
+# ---- one-demo part files: a collection's or a recloud's finished demos, before the whole file is assembled ----
+
+
+def write_demo_file(path: str | os.PathLike, ep: Episode) -> None:
+    """A file holding one demo (group "demo"), written atomically."""
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        write_episode(f.create_group("demo"), ep)
+
+
+def write_demo_copy(path: str | os.PathLike, demo: h5py.Group, new_obs: dict[str, np.ndarray], attrs: dict[str, Any],
+                    drop: Iterable[str] = ()) -> None:
+    """A one-demo file that copies `demo` (its arrays unchanged, not re-encoded) but with the observation arrays
+    `new_obs` in place of (or beside) the stored ones, without the observations in `drop`, and with `attrs` added to
+    its attributes; written atomically."""
+    drop = set(drop) | set(new_obs)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as out:
+        group = out.create_group("demo")
+        for k, v in demo.attrs.items():
+            group.attrs[k] = v
+        for k in demo:
+            if k != "obs":
+                demo.file.copy(demo[k], group, name=k)
+        obs = group.create_group("obs")
+        for k in obs_keys(demo):
+            if k not in drop:
+                demo.file.copy(demo[f"obs/{k}"], obs, name=k)
+        for k, arr in new_obs.items():
+            _put(obs, k, arr)
+        for k, v in attrs.items():
+            group.attrs[k] = _attr(v)
+
+
+@contextmanager
+def open_demo_file(path: str | os.PathLike) -> Iterator[h5py.Group]:
+    """The demo of a part file, read-only."""
+    with h5py.File(path, "r") as f:
+        yield f["demo"]
+
+
 def write_dataset(
     path: str | os.PathLike,
-    demos: Iterable[h5py.Group | Episode],
+    demos: Iterable[h5py.Group | Episode | Path],
     *,
     suite: str,
     task: str,
@@ -273,10 +377,12 @@ def write_dataset(
     extra: dict[str, Any],
     valid_fraction: float = 0.1,
     split_seed: int = 0,
+    masks: dict[str, list[str]] | None = None,
 ) -> int:
-    """Write a complete file atomically from demos: existing groups (copied, not re-encoded) or Episodes.
+    """Write a complete file atomically from demos: existing groups or part files (copied, not re-encoded) or Episodes.
 
-    Returns the number of demos. The file appears at `path` only once it is complete.
+    The split is drawn from `valid_fraction` and `split_seed`, unless `masks` gives it (a file made from another keeps
+    that one's). Returns the number of demos. The file appears at `path` only once it is complete.
     """
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
@@ -287,6 +393,9 @@ def write_dataset(
                 name = f"demo_{len(names)}"
                 if isinstance(demo, Episode):
                     write_episode(data.create_group(name), demo)
+                elif isinstance(demo, Path):  # a part file: opened only while its demo is copied
+                    with open_demo_file(demo) as g:
+                        g.file.copy(g, data, name=name)
                 else:
                     demo.file.copy(demo, data, name=name)
                 total += int(data[name].attrs["num_samples"])
@@ -299,7 +408,13 @@ def write_dataset(
             data.attrs["config"] = json.dumps(config)
             for k, v in extra.items():
                 data.attrs[k] = _attr(v)
-            train, valid = split_masks(names, valid_fraction, split_seed)
+            if masks is None:
+                train, valid = split_masks(names, valid_fraction, split_seed)
+            else:
+                train, valid = masks.get("train", []), masks.get("valid", [])
+                unknown = sorted(set(train + valid) - set(names))
+                if unknown:
+                    raise DatasetError(f"the split names demos {unknown} that {path} does not hold ({len(names)} demos)")
             mask = f.create_group("mask")
             mask.create_dataset("train", data=np.array(train, dtype="S"))
             mask.create_dataset("valid", data=np.array(valid, dtype="S"))

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import Sampler
 
-from stamp_ms.data.hdf5_format import read_array
+from stamp_ms.data.hdf5_format import demo_group, read_array
 from stamp_ms.data.window_dataset import WindowConfig, WindowDataset, window_indices
 from stamp_ms.errors import StampError
 
@@ -49,7 +49,7 @@ class StretchDataset(WindowDataset):
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         d, t0, L = self.stretches[i]
-        g = self._h5()[f"data/{self.demos[d]}"]
+        g = demo_group(self._h5(), self.demos[d])
         n, T_o = self.lengths[d], self.cfg.obs_horizon
         lo, hi = max(0, t0 - T_o + 1), t0 + L
         out: dict[str, np.ndarray] = {f"frame_{k}": self.read_frames(g, d, k, lo, hi) for k in self.cfg.obs_keys}

@@ -22,7 +22,16 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from stamp_ms.data.hdf5_format import demo_keys, open_dataset, read_array
+from stamp_ms.data.hdf5_format import (
+    array_shape,
+    demo_group,
+    demo_keys,
+    num_samples,
+    obs_keys,
+    open_dataset,
+    read_array,
+    read_masks,
+)
 from stamp_ms.data.points import subset_index
 from stamp_ms.errors import DatasetError
 
@@ -65,15 +74,16 @@ class WindowDataset(Dataset):
         with open_dataset(self.path) as f:
             names = demo_keys(f)
             if split is not None:
-                if f"mask/{split}" not in f:
-                    raise DatasetError(f"{self.path} has no mask/{split}; splits available: {list(f.get('mask', {}).keys())}")
-                chosen = {n.decode() if isinstance(n, bytes) else n for n in f[f"mask/{split}"][()]}
+                masks = read_masks(f)
+                if split not in masks:
+                    raise DatasetError(f"{self.path} has no mask/{split}; splits available: {list(masks)}")
+                chosen = set(masks[split])
                 names = [n for n in names if n in chosen]
-            missing = [k for k in cfg.obs_keys if names and f"obs/{k}" not in f[f"data/{names[0]}"]]
+            missing = [k for k in cfg.obs_keys if names and k not in obs_keys(demo_group(f, names[0]))]
             if missing:
-                raise DatasetError(f"{self.path} has no obs/{missing[0]}; it has {list(f[f'data/{names[0]}'].get('obs', {}).keys())}")
+                raise DatasetError(f"{self.path} has no obs/{missing[0]}; it has {obs_keys(demo_group(f, names[0]))}")
             self.demos = names
-            self.lengths = [int(f[f"data/{n}"].attrs["num_samples"]) for n in names]
+            self.lengths = [num_samples(demo_group(f, n)) for n in names]
             self.cloud_index = self._subset(f) if "point_cloud" in cfg.obs_keys and names else None
         self.index = [(d, t) for d, n in enumerate(self.lengths) for t in range(n)]
         self._file: h5py.File | None = None
@@ -85,14 +95,14 @@ class WindowDataset(Dataset):
     def _subset(self, f: h5py.File) -> list[np.ndarray] | None:
         """Per demo, (T, num_points) indices into the stored clouds; None when the windows take them as stored.
         Chosen here, in the main process, so that DataLoader workers inherit them instead of sampling each epoch."""
-        stored = f[f"data/{self.demos[0]}/obs/point_cloud"].shape[1]
+        stored = array_shape(demo_group(f, self.demos[0]), "obs/point_cloud")[1]
         k = self.cfg.num_points
         if k is None or k == stored:
             return None
         if k > stored:
             raise DatasetError(f"{self.path} stores {stored} points per cloud, fewer than the {k} asked for; collect with "
                                f"--num-points {k} or more, or ask for at most {stored}")
-        return [subset_index(read_array(f[f"data/{n}"], "obs/point_cloud"), k) for n in self.demos]
+        return [subset_index(read_array(demo_group(f, n), "obs/point_cloud"), k) for n in self.demos]
 
     def read_frames(self, group: h5py.Group, demo: int, key: str, lo: int, hi: int) -> np.ndarray:
         """obs/`key` of steps lo..hi-1 in one contiguous read; clouds subsampled to cfg.num_points."""
@@ -103,7 +113,7 @@ class WindowDataset(Dataset):
 
     def _h5(self) -> h5py.File:
         if self._file is None or self._pid != os.getpid():
-            self._file = h5py.File(self.path, "r")
+            self._file = open_dataset(self.path)
             self._pid = os.getpid()
         return self._file
 
@@ -113,7 +123,7 @@ class WindowDataset(Dataset):
         return state
 
     def read_window(self, demo: int, t: int) -> dict[str, np.ndarray]:
-        g = self._h5()[f"data/{self.demos[demo]}"]
+        g = demo_group(self._h5(), self.demos[demo])
         idx = window_indices(t, self.lengths[demo], self.cfg)
         out: dict[str, np.ndarray] = {}
         lo, hi = int(idx["frames"][0]), int(idx["frames"][-1]) + 1
@@ -135,7 +145,7 @@ class WindowDataset(Dataset):
 
     def obs_shape(self, key: str) -> tuple[int, ...]:
         """Shape of one stored frame of obs/`key` (e.g. (N, 3) for point_cloud)."""
-        return tuple(self._h5()[f"data/{self.demos[0]}/obs/{key}"].shape[1:])
+        return array_shape(demo_group(self._h5(), self.demos[0]), f"obs/{key}")[1:]
 
     def check_values(self) -> None:
         """Refuse, before any training, a demo whose window arrays are missing, unreadable or hold NaN/inf: NaN trains
@@ -143,12 +153,12 @@ class WindowDataset(Dataset):
         f = self._h5()
         for n in self.demos:
             for key in (*(f"obs/{k}" for k in self.cfg.obs_keys), "actions"):
-                read_array(f[f"data/{n}"], key, finite=True)
+                read_array(demo_group(f, n), key, finite=True)
 
     def all_actions(self) -> np.ndarray:
         """Every action of the selected demos, for fitting the normaliser."""
         f = self._h5()
-        return np.concatenate([read_array(f[f"data/{n}"], "actions") for n in self.demos])
+        return np.concatenate([read_array(demo_group(f, n), "actions") for n in self.demos])
 
     def all_obs(self, key: str) -> np.ndarray:
         """Every frame of obs/`key` of the selected demos, as the windows deliver it (clouds subsampled)."""
@@ -163,5 +173,5 @@ class WindowDataset(Dataset):
     def _demo_obs(self, key: str) -> Iterator[np.ndarray]:
         f = self._h5()
         for d, n in enumerate(self.demos):
-            yield self.read_frames(f[f"data/{n}"], d, key, 0, self.lengths[d])
+            yield self.read_frames(demo_group(f, n), d, key, 0, self.lengths[d])
 

@@ -7,13 +7,24 @@ import pytest
 from stamp_ms.data.hdf5_format import (
     Episode,
     content_fingerprint,
+    data_attrs,
+    demo_at,
+    demo_attrs,
+    demo_group,
     demo_keys,
+    obs_keys,
     open_dataset,
+    open_demo_file,
+    read_array,
     read_episode,
     read_info,
+    read_masks,
     split_masks,
     write_dataset,
+    write_demo_copy,
+    write_demo_file,
 )
+from stamp_ms.data.parts_folder import PartsFolder
 from stamp_ms.errors import DatasetError
 
 
@@ -134,3 +145,51 @@ def test_the_fingerprint_names_the_content_not_the_file(tmp_path):
                   config={"a": 2}, extra={"camera": {"fovy_deg": 45.0}, "num_points": 16})
     prints = {content_fingerprint(tmp_path / f"{n}.h5") for n in "acdef"}
     assert len(prints) == 5
+
+
+def test_part_files_assemble_into_a_file_with_a_given_split(tmp_path):
+    """A collection's and a recloud's path: one-demo part files, a copy of one with new clouds (the stored rgb
+    dropped), and a file assembled from the parts with the split it is given."""
+    eps = [make_episode(12, seed=i) for i in range(3)]
+    eps[1].obs["point_rgb"] = np.zeros((12, 16, 3), np.float32)
+    parts = [tmp_path / f"part_{i}.h5" for i in range(3)]
+    for ep, part in zip(eps, parts):
+        write_demo_file(part, ep)
+    new_cloud = np.ones((12, 8, 3), np.float32)
+    copy = tmp_path / "copy.h5"
+    with open_demo_file(parts[1]) as g:
+        write_demo_copy(copy, g, {"point_cloud": new_cloud}, {"camera": {"fovy_deg": 30.0}}, drop=["point_rgb"])
+    with open_demo_file(copy) as g:
+        assert sorted(obs_keys(g)) == ["agent_pos", "point_cloud"]
+        assert np.array_equal(read_array(g, "obs/point_cloud"), new_cloud)
+        assert np.array_equal(read_array(g, "obs/agent_pos"), eps[1].obs["agent_pos"])  # copied as stored
+        assert np.array_equal(read_array(g, "states"), eps[1].states)
+        assert demo_attrs(g)["camera"] == {"fovy_deg": 30.0} and demo_attrs(g)["episode_record"] == {"rand_vec": [0.1, 0.2]}
+    out = tmp_path / "d.h5"
+    assert write(out, [parts[0], copy, parts[2]], masks={"train": ["demo_0", "demo_2"], "valid": ["demo_1"]}) == 3
+    with open_dataset(out) as f:
+        assert read_masks(f) == {"train": ["demo_0", "demo_2"], "valid": ["demo_1"]}
+        assert data_attrs(f)["config"] == {"a": 1} and data_attrs(f)["total"] == 36
+        name, g = demo_at(f, 1)
+        assert name == "demo_1" and np.array_equal(read_array(g, "obs/point_cloud"), new_cloud)
+        with pytest.raises(DatasetError, match="there is no demo 3"):
+            demo_at(f, 3)
+        with pytest.raises(DatasetError, match="has no demo demo_7; it has demo_0, demo_1, demo_2"):
+            demo_group(f, "demo_7")
+    with pytest.raises(DatasetError, match=r"the split names demos \['demo_5'\]"):
+        write(tmp_path / "bad.h5", parts, masks={"train": ["demo_0"], "valid": ["demo_5"]})
+    assert not (tmp_path / "bad.h5").exists()
+
+
+def test_a_parts_folder_refuses_parts_of_other_settings(tmp_path):
+    folder = PartsFolder(tmp_path / "out.h5.parts", "collection")
+    folder.open({"seed": 0})
+    folder.open({"seed": 1})  # nothing finished yet: the new settings replace the old
+    write_demo_file(folder.path("attempt_000000.h5"), make_episode(5))
+    (folder.root / ".tmp-half-written").write_text("")
+    with pytest.raises(DatasetError, match="holds a resumable collection made with other settings"):
+        folder.open({"seed": 2})
+    folder.open({"seed": 1})
+    assert [p.name for p in folder.parts()] == ["attempt_000000.h5"]  # the killed write's leftover is gone
+    folder.remove()
+    assert not folder.exists()

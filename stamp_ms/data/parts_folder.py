@@ -1,0 +1,56 @@
+"""The folder of finished parts beside an output file (`OUT.parts/`, `OUT.recloud-parts/`).
+
+A long write (a collection, a recloud) keeps each finished piece as its own file here, so a killed run loses only
+the piece in progress and the same command resumes. settings.json records what the pieces were made with: a
+resume with other settings is refused, because its pieces would not belong in one file.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any, Callable
+
+from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms.config_diff import config_differences
+from stamp_ms.errors import DatasetError
+
+SETTINGS = "settings.json"
+
+
+class PartsFolder:
+    """`root/`: settings.json and the parts; `what` names the run in messages ("collection", "recloud")."""
+
+    def __init__(self, root: Path, what: str) -> None:
+        self.root = root
+        self.what = what
+
+    def exists(self) -> bool:
+        return self.root.is_dir()
+
+    def open(self, settings: dict[str, Any], migrate: Callable[[dict[str, Any]], dict[str, Any]] = lambda d: d) -> None:
+        """Create the folder or take up the one there; `migrate` brings the stored settings to today's form first."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        for stale in self.root.glob(".tmp-*"):  # leftovers of a killed write
+            stale.unlink()
+        meta = self.root / SETTINGS
+        if meta.exists() and self.parts():
+            diffs = config_differences(migrate(json.loads(meta.read_text())), settings)
+            if diffs:
+                raise DatasetError(
+                    f"{self.root} holds a resumable {self.what} made with other settings:\n  " + "\n  ".join(diffs)
+                    + f"\nRun the original command to finish it, choose another --out, or delete {self.root}."
+                )
+        else:  # new, or nothing finished yet: nothing to protect
+            write_text_atomic(meta, json.dumps(settings, indent=2))
+
+    def path(self, name: str) -> Path:
+        return self.root / name
+
+    def parts(self, pattern: str = "*") -> list[Path]:
+        """The finished parts whose names match `pattern` (settings.json and half-written files are none)."""
+        return sorted(p for p in self.root.glob(pattern) if p.name != SETTINGS and not p.name.startswith(".tmp-"))
+
+    def remove(self) -> None:
+        shutil.rmtree(self.root)
