@@ -17,6 +17,7 @@ Target: per-worker throughput >= 70% of the floor.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -26,14 +27,13 @@ from pathlib import Path
 import numpy as np
 
 from datagen.collection import CollectConfig, collect, run_expert_episode
-from envs import make_env, suite_class
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
 from stamp_ms.pointcloud import depth_to_world_points, farthest_point_sample
 
 
 def measure_floor(cfg: CollectConfig, steps: int) -> dict[str, float]:
-    env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
+    env = cfg.make()
     obs = env.reset(0)
     rng = np.random.default_rng(0)
     t_sim = t_render = t_fps = 0.0
@@ -74,7 +74,7 @@ def _floor_step(env, cfg: CollectConfig, action: np.ndarray) -> tuple[float, flo
 
 
 def measure_worker(cfg: CollectConfig, episodes: int) -> float:
-    env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
+    env = cfg.make()
     run_expert_episode(env, cfg, 0)  # warm-up
     t0 = time.perf_counter()
     steps = sum(run_expert_episode(env, cfg, j).num_samples for j in range(1, episodes + 1))
@@ -96,10 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
-    cls = suite_class(args.suite)
-    task = cls.canonical_task(args.task)
-    cfg = CollectConfig(args.suite, task, cls.default_obs_config(task), max_steps=args.max_steps or cls.default_max_steps(task),
-                        env_options=cls.check_env_options({}))
+    cfg = CollectConfig.suite_default(args.suite, args.task)
+    if args.max_steps:
+        cfg = dataclasses.replace(cfg, max_steps=args.max_steps)
 
     floor = measure_floor(cfg, 400 if cfg.suite == "metaworld" else 100)
     worker = measure_worker(cfg, args.episodes)

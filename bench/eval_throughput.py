@@ -22,7 +22,6 @@ import time
 from pathlib import Path
 
 from datagen.collection import CollectConfig, collect
-from envs import suite_class
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.checkpoint import checkpoint_dataset
 from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
@@ -47,10 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
-    cls = suite_class(args.suite)
-    task = cls.canonical_task(args.task)
-    cfg = CollectConfig(args.suite, task, cls.default_obs_config(task), max_steps=cls.default_max_steps(task),
-                        env_options=cls.check_env_options({}))
+    cfg = CollectConfig.suite_default(args.suite, args.task)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "demos.h5"
@@ -70,7 +66,7 @@ def main() -> int:
                              "env_steps_per_s": res["env_steps_per_s"], "plan_ms_median": res["latency_ms"]["median"],
                              "observe_ms_median": res["latency_ms"]["observe_only_median"], "episodes": res["episodes"]})
                 print(f"  {policy_name}: {res['env_steps_per_s']:.1f} env steps/s", flush=True)
-    print(f"\n{args.suite}/{task}, {args.episodes} episodes of {cfg.max_steps} steps, {os.cpu_count()} CPUs")
+    print(f"\n{args.suite}/{cfg.task}, {args.episodes} episodes of {cfg.max_steps} steps, {os.cpu_count()} CPUs")
     print(f"{'measure':<44}{'env steps/s':>12}{'plan ms':>9}{'frame ms':>10}")
     for r in rows:
         print(f"{r['what']:<44}{r['env_steps_per_s']:>12.1f}{r.get('plan_ms_median', float('nan')):>9.2f}"
@@ -86,7 +82,7 @@ def main() -> int:
         print()
     if args.json:
         write_json_atomic(args.json, {"command": "python bench/eval_throughput.py " + " ".join(sys.argv[1:]), "suite": args.suite,
-                                      "task": task, "workers": args.workers, "cpus": os.cpu_count(),
+                                      "task": cfg.task, "workers": args.workers, "cpus": os.cpu_count(),
                                       "rows": rows, **targets})
     return 0
 

@@ -28,8 +28,7 @@ import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
 from envs.batched import BatchedEnv, EpisodeStart
-from envs.env_spec import RolloutSpec
-from envs.registry import suite_class
+from envs.env_spec import EnvSpec
 from envs.worker_pool import WorkerPoolEnv
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
@@ -76,7 +75,7 @@ def sim_alone_in_process(task: str, backend: str, num_envs: int, steps: int) -> 
 
 def in_process_rates(task: str, backend: str, num_envs: int, steps: int, device: str) -> tuple[float, float]:
     """(clouds, clouds + policy) of ManiSkill's own batched env: one process, E scenes."""
-    spec = RolloutSpec("maniskill", task, suite_class("maniskill").default_obs_config(task), max_steps=10 * steps)
+    spec = EnvSpec.suite_default("maniskill", task, max_steps=10 * steps)
     from envs.maniskill_batched import ManiSkillBatchedEnv
 
     env = ManiSkillBatchedEnv(spec, num_envs, device=device, sim_backend=backend)
@@ -134,8 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
-    obs_cfg = suite_class("maniskill").default_obs_config(args.task)
-    spec = RolloutSpec("maniskill", args.task, obs_cfg, max_steps=10 * args.steps)
+    spec = EnvSpec.suite_default("maniskill", args.task, max_steps=10 * args.steps)
     rows = []
     for E in args.envs:
         sim = sim_alone_workers(args.task, E, args.steps)
@@ -152,12 +150,12 @@ def main() -> int:
         clouds, policy = in_fresh_process(in_process_rates, args.task, backend, args.gpu_envs, args.steps, args.device)
         rows.append({"backend": f"{backend}, one process", "envs": args.gpu_envs, "sim": sim, "clouds": clouds, "policy": policy})
         print(f"  {rows[-1]}", file=sys.stderr)
-    print(f"ManiSkill {args.task}, {obs_cfg.num_points} points, {args.steps} steps per measurement: env-steps/s")
+    print(f"ManiSkill {args.task}, {spec.obs.num_points} points, {args.steps} steps per measurement: env-steps/s")
     print("| backend | envs | sim alone | with clouds | with clouds + STAMP (tiny) |\n| --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['backend']} | {r['envs']} | {r['sim']:.1f} | {r['clouds']:.1f} | {r['policy']:.1f} |")
     if args.json:
-        write_json_atomic(args.json, {"task": args.task, "steps": args.steps, "num_points": obs_cfg.num_points, "rows": rows})
+        write_json_atomic(args.json, {"task": args.task, "steps": args.steps, "num_points": spec.obs.num_points, "rows": rows})
     return 0
 
 

@@ -16,15 +16,16 @@ import os
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from envs import ObsConfig, PointCloudEnv, make_env
+from envs import PointCloudEnv
 from envs.base import ExpertFailed, StepResult
+from envs.env_spec import EnvSpec
 from envs.seeding import episode_seed
 from stamp_ms.atomic_files import is_disk_full, write_text_atomic
 from stamp_ms.config_diff import config_differences
@@ -47,27 +48,16 @@ from stamp_ms.worker_lifetime import children_ignore_interrupts, die_with_parent
 
 
 @dataclass(frozen=True)
-class CollectConfig:
-    """Everything that decides what an episode looks like; stored in the file and checked on resume."""
+class CollectConfig(EnvSpec):
+    """Everything that decides what an episode looks like: the environment and the seed its episodes' seeds come from;
+    stored in the file and checked on resume."""
 
-    suite: str
-    task: str
-    obs: ObsConfig
-    max_steps: int = 200
     seed: int = 0
-    env_options: dict[str, Any] = field(default_factory=dict)  # the suite's own settings (ManiSkill: control mode, ...)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["obs"]["crop_low"] = list(self.obs.crop_low)
-        d["obs"]["crop_high"] = list(self.obs.crop_high)
-        return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "CollectConfig":
+    def from_dict(cls, d: dict[str, Any], **fields: Any) -> "CollectConfig":
         """Also reads configs of files written before a field existed: it takes its default (as they were made)."""
-        return cls(suite=d["suite"], task=d["task"], obs=ObsConfig(**d["obs"]), max_steps=d["max_steps"], seed=d["seed"],
-                   env_options=dict(d.get("env_options", {})))
+        return super().from_dict(d, seed=int(d["seed"]), **fields)
 
 
 def migrated(settings: dict[str, Any]) -> dict[str, Any]:
@@ -201,7 +191,7 @@ def _init_worker(cfg: CollectConfig, out: str, parent_pid: int | None = None) ->
         die_with_parent(parent_pid)
     _worker_cfg = cfg
     _worker_parts = PartsDir(Path(out))
-    _worker_env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
+    _worker_env = cfg.make()
 
 
 def _run_attempt(attempt: int) -> AttemptResult:

@@ -17,7 +17,7 @@ import h5py
 import numpy as np
 
 from datagen.collection import CollectConfig
-from envs import ObsConfig, PointCloudEnv, make_env, suite_class
+from envs import ObsConfig, PointCloudEnv, suite_class
 from stamp_ms.atomic_files import atomic_path, write_json_atomic
 from stamp_ms.data.hdf5_format import (
     Episode,
@@ -177,7 +177,7 @@ def import_maniskill(src: Path, out: Path, task: str | None, obs_for_task: Calla
         cfg = CollectConfig(suite="maniskill", task=task, obs=obs_for_task(task),
                             max_steps=max(cls.default_max_steps(task), longest), env_options=cls.check_env_options(options))
         expert = f"maniskill-trajectory ({meta.get('source_type', 'unknown source')})"
-        with make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options) as env:
+        with cfg.make() as env:
             n = write_dataset(
                 out,
                 maniskill_episodes(env, trajs, expert),

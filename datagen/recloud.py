@@ -13,6 +13,7 @@ docs/dataset-format.md, "New clouds from stored states".
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import shlex
 import sys
@@ -27,7 +28,7 @@ from tqdm import tqdm
 from datagen.collect import check_output_path
 from datagen.collection import CollectConfig
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
-from envs import ObsConfig, PointCloudEnv, make_env, suite_class
+from envs import ObsConfig, PointCloudEnv, suite_class
 from stamp_ms.atomic_files import is_disk_full
 from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_file, run_main
 from stamp_ms.config_diff import config_differences
@@ -108,8 +109,7 @@ def read_source(path: Path) -> Source:
 
 def recloud_settings(src: Source, obs: ObsConfig) -> dict[str, Any]:
     """What decides the output: the source's bytes and the new observation config; checked on resume."""
-    new = CollectConfig(src.cfg.suite, src.cfg.task, obs, src.cfg.max_steps, src.cfg.seed, src.cfg.env_options)
-    return {"recloud_of": src.sha256, "obs": new.to_dict()["obs"]}
+    return {"recloud_of": src.sha256, "obs": dataclasses.replace(src.cfg, obs=obs).to_dict()["obs"]}
 
 
 # ---- the parts directory ----------------------------------------------------
@@ -243,7 +243,7 @@ def _recloud(src: Source, obs: ObsConfig, out: Path, command: str,
     if progress:
         progress(len(done), len(src.demos))
     if todo:
-        env = make_env(src.cfg.suite, src.cfg.task, obs, src.cfg.env_options)
+        env = dataclasses.replace(src.cfg, obs=obs).make()
         try:
             for i in todo:
                 n, p = recloud_demo(env, src, i, parts)
@@ -265,8 +265,7 @@ def _assemble(src: Source, obs: ObsConfig, out: Path, parts: RecloudParts, comma
     observation options, and where it came from."""
     with open_dataset(src.path) as f:
         masks = read_masks(f)
-    new_cfg = CollectConfig(src.cfg.suite, src.cfg.task, obs, src.cfg.max_steps, src.cfg.seed, src.cfg.env_options)
-    cfg = {**src.attrs["config"], **new_cfg.to_dict()}  # keys the source added (a converted file's source) stay
+    cfg = {**src.attrs["config"], **dataclasses.replace(src.cfg, obs=obs).to_dict()}  # keys the source added (a converted file's source) stay
     a = src.attrs
     made = {
         "source": str(src.path.resolve()),

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen.collection import CollectConfig
-from envs import make_env
 from stamp_ms.data.hdf5_format import data_attrs, demo_at, demo_attrs, has_states, open_dataset, read_array
 from stamp_ms.errors import DatasetError
 
@@ -71,7 +70,7 @@ def replay_demo(path: str, demo: int, by_states: bool = False) -> ReplayReport:
         actions, states = read_array(g, "actions"), read_array(g, "states")
         clouds = read_array(g, "obs/point_cloud")
         success_stored = bool(attrs["success"])
-    env = make_env(cfg.suite, cfg.task, cfg.obs, cfg.env_options)
+    env = cfg.make()
     try:
         obs = env.reset_to(record, states[0])
         drift = np.zeros(len(actions))

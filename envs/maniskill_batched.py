@@ -22,14 +22,14 @@ import torch
 from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
 from envs.batched import BatchedEnv, BatchStep, EpisodeStart
-from envs.env_spec import RolloutSpec
+from envs.env_spec import EnvSpec
 from envs.maniskill_env import ManiSkillEnv, render_camera_rgb
 from envs.maniskill_wrapper import PointCloudWrapper, cloud_empty
 from stamp_ms.errors import EmptyCloudError, StampError
 
 
 class ManiSkillBatchedEnv(BatchedEnv):
-    def __init__(self, spec: RolloutSpec, num_envs: int, device: str | torch.device = "cuda", sim_backend: str | None = None) -> None:
+    def __init__(self, spec: EnvSpec, num_envs: int, device: str | torch.device = "cuda", sim_backend: str | None = None) -> None:
         if spec.suite != "maniskill":
             raise StampError(f"ManiSkillBatchedEnv runs ManiSkill tasks, not suite {spec.suite!r}")
         opts = ManiSkillEnv.check_env_options(spec.env_options)

@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from envs.env_spec import RolloutSpec
+from envs.env_spec import EnvSpec
 from envs.maniskill_env import (
     MANISKILL_CROP_HIGH,
     MANISKILL_CROP_LOW,
@@ -80,7 +80,7 @@ class PointCloudWrapper(gym.ObservationWrapper):
         })
 
     @classmethod
-    def from_spec(cls, spec: RolloutSpec, num_envs: int = 1, sim_backend: str | None = None, **make_kwargs: Any) -> "PointCloudWrapper":
+    def from_spec(cls, spec: EnvSpec, num_envs: int = 1, sim_backend: str | None = None, **make_kwargs: Any) -> "PointCloudWrapper":
         """A ManiSkill env observed as `spec` says: its task, camera, crop box, point count, robot and control mode.
         `sim_backend`: the spec's for one env, physx_cuda for more (ManiSkill's CPU simulation holds one);
         `make_kwargs` go on to `gym.make`."""
@@ -100,7 +100,7 @@ class PointCloudWrapper(gym.ObservationWrapper):
                      **make_kwargs: Any) -> "PointCloudWrapper":
         """The env a dataset was collected in (or a checkpoint trained for), observed as the file was (`from_spec`)."""
         try:
-            return cls.from_spec(RolloutSpec.from_file(path), num_envs, sim_backend, **make_kwargs)
+            return cls.from_spec(EnvSpec.from_file(path), num_envs, sim_backend, **make_kwargs)
         except StampError as e:
             raise StampError(f"{path}: {e}") from e
 

@@ -21,8 +21,7 @@ import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
 from envs.batched import BatchedEnv, BatchStep, EpisodeStart, WorkerLost
-from envs.env_spec import RolloutSpec
-from envs.registry import make_env
+from envs.env_spec import EnvSpec
 from stamp_ms.errors import EmptyCloudError, StampError
 from stamp_ms.worker_lifetime import children_ignore_interrupts
 
@@ -44,9 +43,9 @@ class PointCloudGymEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, spec: RolloutSpec) -> None:
+    def __init__(self, spec: EnvSpec) -> None:
         self.spec = spec
-        self.env = make_env(spec.suite, spec.task, spec.obs, spec.env_options)
+        self.env = spec.make()
         obs = self.env.reset(0)
         self.observation_space = gym.spaces.Dict({
             "point_cloud": gym.spaces.Box(-np.inf, np.inf, obs["point_cloud"].shape, np.float32),
@@ -148,7 +147,7 @@ class QuietWorkersVectorEnv(AsyncVectorEnv):
         super()._check_spaces()
 
 
-def make_vector_env(spec: RolloutSpec, num_envs: int) -> AsyncVectorEnv:
+def make_vector_env(spec: EnvSpec, num_envs: int) -> AsyncVectorEnv:
     """`num_envs` spawned workers, each with its own simulator and renderer, single-threaded; autoreset disabled."""
     if num_envs < 1:
         raise StampError(f"--num-envs must be >= 1, got {num_envs}")
@@ -164,7 +163,7 @@ _LOST = (EOFError, ConnectionError, BrokenPipeError, mp.TimeoutError)
 class WorkerPoolEnv(BatchedEnv):
     """E spawned worker processes, one `PointCloudGymEnv` each; numpy at the pipes, torch outside."""
 
-    def __init__(self, spec: RolloutSpec, num_envs: int, step_timeout_s: float = 300.0) -> None:
+    def __init__(self, spec: EnvSpec, num_envs: int, step_timeout_s: float = 300.0) -> None:
         self.spec, self.num_envs, self.step_timeout_s = spec, num_envs, step_timeout_s
         self.worker_processes = num_envs
         self.device = torch.device("cpu")

@@ -10,10 +10,10 @@ import torch
 
 from envs import make_env, suite_class
 from envs.batched import EpisodeStart, WorkerLost
-from envs.env_spec import RolloutSpec
+from envs.env_spec import EnvSpec
 from envs.worker_pool import WorkerPoolEnv
 
-SPEC = RolloutSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=4)
+SPEC = EnvSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=4)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import torch
 
 from envs import make_env, suite_class
 from envs.batched import EpisodeStart
-from envs.env_spec import RolloutSpec
+from envs.env_spec import EnvSpec
 from envs.maniskill_batched import ManiSkillBatchedEnv
 from envs.maniskill_wrapper import PointCloudWrapper
 from stamp_ms.errors import EmptyCloudError, StampError
@@ -22,7 +22,7 @@ from stamp_ms.pointcloud import CropBox
 from tests.conftest import REPO
 
 TASK = "PickCube-v1"
-SPEC = RolloutSpec("maniskill", TASK, suite_class("maniskill").default_obs_config(TASK), max_steps=3)
+SPEC = EnvSpec("maniskill", TASK, suite_class("maniskill").default_obs_config(TASK), max_steps=3)
 
 
 @pytest.fixture(scope="module")

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from envs import make_env, suite_class
-from envs.env_spec import RolloutSpec
+from envs.env_spec import EnvSpec
 from envs.worker_pool import WORKER_THREAD_VARS, PointCloudGymEnv, make_vector_env, single_threaded_children
 from stamp_ms.errors import StampError
 
-SPEC = RolloutSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=5)
+SPEC = EnvSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=5)
 
 
 def test_gym_adapter_matches_the_env_and_idles_after_the_last_step():
@@ -51,9 +51,9 @@ def test_vector_env_resets_only_the_masked_worker():
 
 def test_rollout_spec_errors_name_the_problem():
     with pytest.raises(StampError, match="suite 'isaac'.*available suites: adroit, maniskill, metaworld"):
-        RolloutSpec.from_collect_config({**SPEC.to_dict(), "suite": "isaac"})
+        EnvSpec.from_config({**SPEC.to_dict(), "suite": "isaac"})
     with pytest.raises(StampError, match="does not say how its environment was built"):
-        RolloutSpec.from_collect_config({"suite": "metaworld", "task": "reach-v3", "obs": {"num_points": 64}})
+        EnvSpec.from_config({"suite": "metaworld", "task": "reach-v3", "obs": {"num_points": 64}})
 
 
 def _send_thread_vars(queue) -> None:

@@ -58,11 +58,11 @@ def test_one_seed_gives_the_same_maniskill_episodes_for_one_and_two_workers(mani
 
 
 def test_the_default_maniskill_episode_length_follows_the_demos():
-    from envs.env_spec import RolloutSpec
+    from envs.env_spec import EnvSpec
     from envs.registry import suite_class
     from train.rollout.evaluation import default_max_steps
 
-    spec = RolloutSpec("maniskill", "PickCube-v1", suite_class("maniskill").default_obs_config(), max_steps=400)
+    spec = EnvSpec("maniskill", "PickCube-v1", suite_class("maniskill").default_obs_config(), max_steps=400)
     dataset = {"env_args": {"max_episode_steps": 50}, "num_demos": 10, "total_steps": 700}
     assert default_max_steps(dataset, spec) == 110  # 1.5 x 70 = 105, rounded up to 110 (above the registered 50)
     assert default_max_steps({**dataset, "total_steps": 200}, spec) == 50  # short demos: the registered limit
@@ -81,11 +81,11 @@ def test_a_collected_maniskill_file_stores_the_registered_limit(maniskill_datase
 
 
 def test_the_wrapper_made_from_a_checkpoint_observes_as_its_dataset(maniskill_checkpoint, maniskill_dataset):
-    from envs.env_spec import RolloutSpec
+    from envs.env_spec import EnvSpec
     from envs.maniskill_wrapper import PointCloudWrapper
 
-    spec = RolloutSpec.from_file(maniskill_dataset[0])
-    assert RolloutSpec.from_file(maniskill_checkpoint) == spec
+    spec = EnvSpec.from_file(maniskill_dataset[0])
+    assert EnvSpec.from_file(maniskill_checkpoint) == spec
     env = PointCloudWrapper.from_dataset(maniskill_checkpoint)
     try:
         obs, _ = env.reset(seed=3)

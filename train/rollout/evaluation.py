@@ -21,7 +21,7 @@ from typing import Any, Sequence
 import torch
 
 from envs.batched import BatchedEnv
-from envs.env_spec import RolloutSpec
+from envs.env_spec import EnvSpec
 from envs.registry import suite_class
 from envs.seeding import EVAL_STREAM, episode_seed
 from envs.worker_pool import WorkerPoolEnv
@@ -33,19 +33,19 @@ from train.rollout.runner import EvalResult, run_episodes
 from train.rollout.thread_placement import threads_beside
 
 
-def default_max_steps(dataset: dict[str, Any], spec: RolloutSpec) -> int:
+def default_max_steps(dataset: dict[str, Any], spec: EnvSpec) -> int:
     """The evaluation episode length a dataset implies: its suite's rule (`evaluation_max_steps`)."""
     return suite_class(spec.suite).evaluation_max_steps(spec.task, dataset, spec.max_steps)
 
 
-def rollout_spec(checkpoint: dict[str, Any], source: str = "the checkpoint", max_steps: int | None = None) -> RolloutSpec:
+def rollout_spec(checkpoint: dict[str, Any], source: str = "the checkpoint", max_steps: int | None = None) -> EnvSpec:
     """The environment a checkpoint's policy was trained for; `max_steps` overrides the suite's default length."""
     dataset = checkpoint.get("dataset") or {}
-    spec = RolloutSpec.from_collect_config(dataset.get("config") or {}, source)
+    spec = EnvSpec.from_config(dataset.get("config") or {}, source)
     return dataclasses.replace(spec, max_steps=max_steps or default_max_steps(dataset, spec))
 
 
-def runs_to_limit(spec: RolloutSpec) -> bool:
+def runs_to_limit(spec: EnvSpec) -> bool:
     """Whether the suite's episodes ignore success and run to their step limit (its `runs_to_limit`)."""
     return suite_class(spec.suite).runs_to_limit
 
@@ -54,7 +54,7 @@ def eval_seeds(seed: int, episodes: int) -> list[int]:
     return [episode_seed(seed, j, EVAL_STREAM) for j in range(episodes)]
 
 
-def make_batched_env(spec: RolloutSpec, num_envs: int, sim: str = "auto", device: str | torch.device = "cpu") -> BatchedEnv:
+def make_batched_env(spec: EnvSpec, num_envs: int, sim: str = "auto", device: str | torch.device = "cpu") -> BatchedEnv:
     """`sim`: `workers` (one process per env), `gpu` (ManiSkill's GPU simulation) or `auto` (GPU for ManiSkill on CUDA)."""
     cuda = torch.device(device).type == "cuda"
     if sim not in ("auto", "workers", "gpu"):
@@ -74,7 +74,7 @@ class RolloutEvaluator:
     """Evaluation episodes of one task in `num_envs` environments (worker processes, or ManiSkill's GPU
     simulation with `sim="gpu"`/`"auto"` on CUDA), kept alive between calls."""
 
-    def __init__(self, spec: RolloutSpec, num_envs: int, device: str = "cpu", sim: str = "auto") -> None:
+    def __init__(self, spec: EnvSpec, num_envs: int, device: str = "cpu", sim: str = "auto") -> None:
         self.spec, self.num_envs, self.device = spec, num_envs, device
         self.env = make_batched_env(spec, num_envs, sim=sim, device=device)
 

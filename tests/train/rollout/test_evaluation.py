@@ -3,11 +3,11 @@
 import pytest
 
 from envs import suite_class
-from envs.env_spec import RolloutSpec
+from envs.env_spec import EnvSpec
 from stamp_ms.errors import StampError
 from train.rollout.evaluation import make_batched_env
 
-SPEC = RolloutSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=4)
+SPEC = EnvSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=4)
 
 
 def test_gpu_simulation_is_refused_for_suites_without_one():

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from envs import make_env, suite_class
-from envs.env_spec import RolloutSpec
+from envs.env_spec import EnvSpec
 from envs.worker_pool import WorkerPoolEnv
 from train.rollout.evaluation import format_table
 from train.rollout.runner import run_episodes
@@ -37,7 +37,7 @@ def test_an_episode_whose_crop_empties_fails_and_the_evaluation_goes_on():
     hand = probe.reset(11)["agent_pos"][:3]  # reach's hand starts at the same place in every variation
     probe.close()
     around_hand = dataclasses.replace(obs, crop_low=tuple(hand - 0.06), crop_high=tuple(hand + 0.06))
-    spec = RolloutSpec("metaworld", "reach-v3", around_hand, max_steps=25)
+    spec = EnvSpec("metaworld", "reach-v3", around_hand, max_steps=25)
     env = WorkerPoolEnv(spec, 2)
     try:
         res = run_episodes(env, LiftingAgent(2, {12}), [11, 12, 13], stop_on_success=False, progress=False)
