@@ -282,6 +282,37 @@ def collect(
                              f"{out} is untouched; free space and run the same command again to resume.") from e
 
 
+class _Attempts:
+    """Which attempts are done (and whether each succeeded), which are running, and which to start next: in attempt
+    order, while the running ones, even if all succeed, would not complete the first `episodes` successes."""
+
+    def __init__(self, done: dict[int, bool], episodes: int, max_attempts: int) -> None:
+        self.done, self.episodes, self.max_attempts = done, episodes, max_attempts
+        self.running: set[int] = set()
+        self.new = self.steps = self.padded = 0  # what this run added
+
+    def kept(self) -> list[int] | None:
+        return _kept_attempts(self.done, self.episodes)
+
+    def start(self) -> int | None:
+        """The next attempt to run, or None when none is wanted (enough are done or running, or the limit is reached)."""
+        optimistic = {**self.done, **dict.fromkeys(self.running, True)}
+        if _kept_attempts(optimistic, self.episodes) is not None or len(self.done) + len(self.running) >= self.max_attempts:
+            return None
+        j = 0
+        while j in self.done or j in self.running:
+            j += 1
+        self.running.add(j)
+        return j
+
+    def finish(self, r: AttemptResult) -> None:
+        self.running.discard(r.attempt)
+        self.done[r.attempt] = r.success
+        self.new += 1
+        self.steps += r.steps
+        self.padded += r.padded_frames
+
+
 def _collect(cfg: CollectConfig, out: Path, episodes: int, *, workers: int, max_attempts: int | None,
              valid_fraction: float, command: str, progress: Callable[[int, int, int], None] | None) -> CollectSummary:
     settings = cfg.to_dict()
@@ -291,76 +322,60 @@ def _collect(cfg: CollectConfig, out: Path, episodes: int, *, workers: int, max_
         n = sum(in_file.values())
         return CollectSummary(str(out), n, len(in_file), 0, 0.0, 0, 0, [j for j, ok in in_file.items() if not ok])
     parts.open(settings)
-    done = {**in_file, **parts.done()}
-    max_attempts = max_attempts or 3 * episodes + 10
+    attempts = _Attempts({**in_file, **parts.done()}, episodes, max_attempts or 3 * episodes + 10)
     t0 = time.perf_counter()
-    new = steps = padded = 0
-
-    def report() -> None:
-        if progress:
-            progress(sum(done.values()), len(done), episodes)
-
-    pending: dict[Future, int] = {}
-
-    def next_attempt() -> int:
-        j = 0
-        while j in done or j in pending.values():
-            j += 1
-        return j
-
-    def should_submit() -> bool:
-        # Submit while the pending attempts, even if all succeed, would not finish the prefix.
-        optimistic = {**done, **{j: True for j in pending.values()}}
-        return _kept_attempts(optimistic, episodes) is None and len(done) + len(pending) < max_attempts
-
+    report = (lambda: progress(sum(attempts.done.values()), len(attempts.done), episodes)) if progress else (lambda: None)
     report()
-    pool = None
     if workers > 1:
-        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                                   initargs=(cfg, str(out), os.getpid()))
+        _run_in_workers(attempts, cfg, out, workers, report)
     else:
-        _init_worker(cfg, str(out))
-    try:
-        while _kept_attempts(done, episodes) is None:
-            if pool is None:
-                if not should_submit():
-                    _raise_too_many_failures(done, episodes, max_attempts, cfg)
-                results = [_run_attempt(next_attempt())]
-            else:
-                with children_ignore_interrupts():  # a submit may start a worker
-                    while len(pending) < workers and should_submit():
-                        j = next_attempt()
-                        pending[pool.submit(_run_attempt, j)] = j
-                if not pending:
-                    _raise_too_many_failures(done, episodes, max_attempts, cfg)
-                finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-                results = []
-                for fut in finished:
-                    del pending[fut]
-                    results.append(fut.result())
-            for r in results:
-                done[r.attempt] = r.success
-                new += 1
-                steps += r.steps
-                padded += r.padded_frames
-            report()
-    except KeyboardInterrupt:
-        if pool is not None:  # the finished episodes are saved parts; the ones in progress are dropped
-            stop_worker_processes()
-        raise
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
-        else:
-            _close_worker()
-
-    kept = _kept_attempts(done, episodes)
+        _run_here(attempts, cfg, out, report)
+    kept = attempts.kept()
     assert kept is not None
     last = kept[-1]
-    failed = sorted(j for j, ok in done.items() if not ok and j <= last)
+    failed = sorted(j for j, ok in attempts.done.items() if not ok and j <= last)
     _assemble(out, parts, kept, cfg, failed, valid_fraction, command)
     parts.remove()
-    return CollectSummary(str(out), len(kept), last + 1, new, time.perf_counter() - t0, steps, padded, failed, assembled=True)
+    return CollectSummary(str(out), len(kept), last + 1, attempts.new, time.perf_counter() - t0, attempts.steps,
+                          attempts.padded, failed, assembled=True)
+
+
+def _run_here(attempts: _Attempts, cfg: CollectConfig, out: Path, report: Callable[[], None]) -> None:
+    """One attempt after another in this process, until the kept ones are done."""
+    _init_worker(cfg, str(out))
+    try:
+        while attempts.kept() is None:
+            j = attempts.start()
+            if j is None:
+                _raise_too_many_failures(attempts.done, attempts.episodes, attempts.max_attempts, cfg)
+            attempts.finish(_run_attempt(j))
+            report()
+    finally:
+        _close_worker()
+
+
+def _run_in_workers(attempts: _Attempts, cfg: CollectConfig, out: Path, workers: int, report: Callable[[], None]) -> None:
+    """Up to `workers` attempts at once in spawned processes; on Ctrl-C the finished ones stay saved as parts and the
+    ones in progress are dropped."""
+    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
+                               initargs=(cfg, str(out), os.getpid()))
+    pending: set[Future] = set()
+    try:
+        while attempts.kept() is None:
+            with children_ignore_interrupts():  # a submit may start a worker
+                while len(pending) < workers and (j := attempts.start()) is not None:
+                    pending.add(pool.submit(_run_attempt, j))
+            if not pending:
+                _raise_too_many_failures(attempts.done, attempts.episodes, attempts.max_attempts, cfg)
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                attempts.finish(fut.result())
+            report()
+    except KeyboardInterrupt:
+        stop_worker_processes()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _raise_too_many_failures(done: dict[int, bool], episodes: int, max_attempts: int, cfg: CollectConfig) -> None:

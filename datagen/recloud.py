@@ -5,7 +5,9 @@
 
 Observation options not given keep the input file's own values (--obs-preset starts from a suite preset
 instead). Everything but obs/point_cloud (and obs/point_rgb) is copied; agent_pos and full_state are
-recomputed from each restored state and must equal the stored ones, else the file is refused. Writing is
+recomputed from each restored state and must equal the stored ones (ManiSkill's: within 1e-5, as its
+restore places links by kinematics), else the file is refused. MetaWorld and ManiSkill files recloud;
+Adroit's cannot (its step observes what its stored states do not hold). Writing is
 resumable (finished demos are kept in OUT.recloud-parts/) and atomic; IN is only read. Format:
 docs/dataset-format.md, "New clouds from stored states".
 """
@@ -75,6 +77,7 @@ class Source:
     attrs: dict[str, Any]  # the data group's attributes, decoded
     demos: list[str]
     steps: int
+    atol: float = 0.0  # how far a restored state's agent_pos and full_state may lie from the stored (the suite's)
 
 
 def read_source(path: Path) -> Source:
@@ -99,12 +102,13 @@ def read_source(path: Path) -> Source:
     except (KeyError, TypeError, ValueError) as e:
         raise DatasetError(f"{path} has no readable collection config ({type(e).__name__}: {e}); it cannot be "
                            "reclouded. Re-collect it with datagen/collect.py.") from e
-    reason = suite_class(cfg.suite).cannot_reobserve  # an unknown suite says so here, too
+    adapter = suite_class(cfg.suite)  # an unknown suite says so here, too
+    reason = adapter.cannot_reobserve
     if reason:
         raise StampError(f"{path} cannot be reclouded: in {cfg.suite}, {reason}, so restored states would not give the "
                          "observations the demos were recorded with. Collect the dataset again with the new "
                          "observation options (datagen/collect.py).")
-    return Source(path, sha256_of(path), cfg, attrs, demos, steps)
+    return Source(path, sha256_of(path), cfg, attrs, demos, steps, adapter.reobserve_atol)
 
 
 def recloud_settings(src: Source, obs: ObsConfig) -> dict[str, Any]:
@@ -166,7 +170,7 @@ def recloud_demo(env: PointCloudEnv, src: Source, index: int, parts: RecloudPart
         for t, state in enumerate(states):
             obs = env.observe_state(state)
             for k, old in stored.items():
-                if not np.array_equal(obs[k], old[t]):
+                if not (np.array_equal(obs[k], old[t]) or (src.atol and np.allclose(obs[k], old[t], rtol=0, atol=src.atol))):
                     raise _mismatch(src.path, name, k, t, obs[k], old[t])
             for k in NEW_OBS_KEYS:
                 if k in obs:

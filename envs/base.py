@@ -74,6 +74,8 @@ class PointCloudEnv(abc.ABC):
     runs_to_limit: ClassVar[bool] = False  # evaluation episodes ignore success and run to their step limit
     # why a restored state does not give the observation it was recorded with ("": it does; datagen/recloud.py)
     cannot_reobserve: ClassVar[str] = ""
+    # how far agent_pos and full_state of a restored state may lie from the recorded ones (0: bit for bit)
+    reobserve_atol: ClassVar[float] = 0.0
 
     def __init__(self, task: str, obs_config: ObsConfig) -> None:
         self.task = task
@@ -190,9 +192,9 @@ class PointCloudEnv(abc.ABC):
 
     def observe_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
         """The observation of a stored state, rendered without stepping (`datagen/recloud.py`): call it for an
-        episode's states in order, after `reset_to` of that episode. Suites that cannot do so keep this refusal;
-        `cannot_reobserve` says why a recloud is refused (ManiSkill renders a state, but not bit for bit as the
-        step did, so it has this hook and a reason)."""
+        episode's states in order, after `reset_to` of that episode. Suites that cannot do so keep this refusal, and
+        `cannot_reobserve` says why a recloud is refused; `reobserve_atol` says how closely the state part of the
+        observation comes back (ManiSkill's, by kinematics: to float32 rounding)."""
         raise StampError(f"the {self.suite} adapter cannot render a stored simulator state ({self.cannot_reobserve}), so "
                          "its datasets cannot be reclouded; collect the dataset again with the new observation options")
 

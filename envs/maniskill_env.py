@@ -225,9 +225,10 @@ class _ActionLog(gym.Wrapper):
 class ManiSkillEnv(PointCloudEnv):
     # As ManiSkill's baselines evaluate, so that both success_once and success_at_end mean something
     runs_to_limit = True
-    cannot_reobserve = ("a restored state places the robot's links by kinematics, not as the step left them: agent_pos "
-                        "differs by ~1e-7 and edge pixels of the clouds flip (measured on PickCube), so a recloud could "
-                        "not check its clouds bit for bit")
+    # A restored state places the robot's links by kinematics, not as the step left them: on a motion-planned PickCube
+    # demo agent_pos came back within 1.2e-7, full_state within 1.5e-8, and 74 of 75 clouds bit for bit (the other
+    # differs in 1 edge point of 1024). A file imported from a trajectory (convert.py) was observed this way already.
+    reobserve_atol = 1e-5
 
     def __init__(self, task: str, obs_config: ObsConfig, control_mode: str, sim_backend: str, robot_uids: str | None) -> None:
         super().__init__(task, obs_config)

@@ -303,57 +303,74 @@ class Trainer:
         end = min(self.total_steps, stop_at or self.total_steps)
         self.out.mkdir(parents=True, exist_ok=True)
         bar = tqdm(total=self.total_steps, initial=st.step, disable=not progress or self.rank != 0, dynamic_ncols=True, desc=self.pcfg.policy)
-        max_norm = tcfg.grad_clip if tcfg.grad_clip is not None else math.inf  # inf: the norm, for the log, unclipped
         t_log, n_log = time.perf_counter(), 0
-        while st.step < end:
-            self.batches.set_epoch(st.epoch, st.batch_in_epoch)
-            loader = DataLoader(self.dataset, batch_sampler=self.batches, collate_fn=collate_stretches,
-                                num_workers=tcfg.num_workers, persistent_workers=False)
-            for batch in loader:
-                batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-                # Ranks may hold different window counts (an episode's last stretch is shorter): each takes its
-                # slice of the global batch's noise, and weights its mean loss by its share of the windows, so that
-                # DDP's gradient average is the global batch's mean, as in one process.
-                sizes = [sum(self.dataset.stretches[i][2] for i in share)
-                         for share in self.batches.rank_shares(st.epoch, st.batch_in_epoch)]
-                B, N, lo = sizes[self.rank], sum(sizes), sum(sizes[:self.rank])
-                assert B == len(batch["actions"]), (B, len(batch["actions"]))
-                noise = self.global_noise(st.step, N).slice(slice(lo, lo + B)).to(self.device)
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=tcfg.bf16):
-                    loss, logs = self.model_loss(batch, noise)
-                self.opt.zero_grad(set_to_none=True)
-                (loss * (B * self.world / N)).backward()
-                gnorm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), max_norm).item()
-                if not (math.isfinite(gnorm) and math.isfinite(logs["loss"])):  # both already synced scalars
-                    bar.close()
-                    raise StampError(self._diverged(logs["loss"], gnorm))
-                self.opt.step()
-                self.sched.step()
-                self.ema.update(self.policy)
-                if self.teacher_ema is not None:
-                    self.teacher_ema.update(self.policy)
-                st.step += 1
-                st.batch_in_epoch += 1
-                n_log += N
-                if st.step % tcfg.log_every == 0 or st.step == self.total_steps:
-                    dt = time.perf_counter() - t_log
-                    self._log({**{f"train/{k}": v for k, v in logs.items()}, "train/lr": self.sched.get_last_lr()[0],
-                               "train/grad_norm": gnorm, "train/samples_per_s": n_log / dt})
-                    bar.set_postfix(loss=f"{logs['loss']:.4g}", sps=f"{n_log / dt:.0f}")
-                    t_log, n_log = time.perf_counter(), 0
-                bar.update(1)
-                if st.step % tcfg.save_every == 0 and self.rank == 0:
-                    self.save("latest.pt")
-                if st.step >= end:
-                    break
-            if st.batch_in_epoch >= self.steps_per_epoch:
-                st.epoch += 1
-                st.batch_in_epoch = 0
-                if tcfg.eval_every and st.epoch % tcfg.eval_every == 0:
-                    self.evaluate()
-                if self.rank == 0:
-                    self.save("latest.pt")
-        bar.close()
+        try:
+            while st.step < end:
+                self.batches.set_epoch(st.epoch, st.batch_in_epoch)
+                loader = DataLoader(self.dataset, batch_sampler=self.batches, collate_fn=collate_stretches,
+                                    num_workers=tcfg.num_workers, persistent_workers=False)
+                for batch in loader:
+                    logs, gnorm, windows = self._optimise(batch)
+                    st.step += 1
+                    st.batch_in_epoch += 1
+                    n_log += windows
+                    if st.step % tcfg.log_every == 0 or st.step == self.total_steps:
+                        rate = n_log / (time.perf_counter() - t_log)
+                        self._log({**{f"train/{k}": v for k, v in logs.items()}, "train/lr": self.sched.get_last_lr()[0],
+                                   "train/grad_norm": gnorm, "train/samples_per_s": rate})
+                        bar.set_postfix(loss=f"{logs['loss']:.4g}", sps=f"{rate:.0f}")
+                        t_log, n_log = time.perf_counter(), 0
+                    bar.update(1)
+                    if st.step % tcfg.save_every == 0 and self.rank == 0:
+                        self.save("latest.pt")
+                    if st.step >= end:
+                        break
+                if st.batch_in_epoch >= self.steps_per_epoch:
+                    self._end_epoch()
+        finally:
+            bar.close()
+        self._finish()
+        return st
+
+    def _optimise(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, float], float, int]:
+        """One update on this rank's share of the global batch; returns the logs, the gradient norm and the global
+        batch's window count. A non-finite loss or gradient stops training before the update is applied."""
+        st, tcfg = self.state, self.tcfg
+        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        # Ranks may hold different window counts (an episode's last stretch is shorter): each takes its slice of the
+        # global batch's noise, and weights its mean loss by its share of the windows, so that DDP's gradient average
+        # is the global batch's mean, as in one process.
+        sizes = [sum(self.dataset.stretches[i][2] for i in share) for share in self.batches.rank_shares(st.epoch, st.batch_in_epoch)]
+        B, N, lo = sizes[self.rank], sum(sizes), sum(sizes[:self.rank])
+        assert B == len(batch["actions"]), (B, len(batch["actions"]))
+        noise = self.global_noise(st.step, N).slice(slice(lo, lo + B)).to(self.device)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=tcfg.bf16):
+            loss, logs = self.model_loss(batch, noise)
+        self.opt.zero_grad(set_to_none=True)
+        (loss * (B * self.world / N)).backward()
+        max_norm = tcfg.grad_clip if tcfg.grad_clip is not None else math.inf  # inf: the norm, for the log, unclipped
+        gnorm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), max_norm).item()
+        if not (math.isfinite(gnorm) and math.isfinite(logs["loss"])):  # both already synced scalars
+            raise StampError(self._diverged(logs["loss"], gnorm))
+        self.opt.step()
+        self.sched.step()
+        self.ema.update(self.policy)
+        if self.teacher_ema is not None:
+            self.teacher_ema.update(self.policy)
+        return logs, gnorm, N
+
+    def _end_epoch(self) -> None:
+        st = self.state
+        st.epoch += 1
+        st.batch_in_epoch = 0
+        if self.tcfg.eval_every and st.epoch % self.tcfg.eval_every == 0:
+            self.evaluate()
+        if self.rank == 0:
+            self.save("latest.pt")
+
+    def _finish(self) -> None:
+        """The final evaluation (unless the last epoch just had it), the last checkpoint, the loggers closed."""
+        st = self.state
         if not st.history or st.history[-1]["step"] != st.step:
             self.evaluate()
         if self.rank == 0:
@@ -362,7 +379,6 @@ class Trainer:
             self._writer.close()
         if self._wandb is not None:
             self._wandb.close()
-        return st
 
     def _diverged(self, loss: float, gnorm: float) -> str:
         latest = self._saved.get("latest.pt")

@@ -1,4 +1,4 @@
-"""datagen/recloud.py on real MetaWorld files: new clouds from the stored states, everything else copied."""
+"""datagen/recloud.py on real MetaWorld and ManiSkill files: new clouds from the stored states, everything else copied."""
 
 import json
 import os
@@ -112,7 +112,7 @@ def test_existing_output_with_other_settings_is_refused(source, recloud64):
     assert sha256(src) == digest
 
 
-@pytest.mark.parametrize("suite, says", [("adroit", "last substep"), ("maniskill", "edge pixels")])
+@pytest.mark.parametrize("suite, says", [("adroit", "last substep")])
 def test_suites_that_cannot_reproduce_their_observations_are_refused(source, tmp_path, suite, says):
     from datagen.recloud import read_source
     from stamp_ms.errors import StampError
@@ -174,3 +174,29 @@ def test_killed_recloud_resumes_with_only_the_missing_demos(source, recloud64, t
     a, b = arrays(ref), arrays(out)
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     assert sha256(src) == digest
+
+
+def test_a_maniskill_file_reclouds_with_its_own_settings_and_with_others(maniskill_dataset, tmp_path):
+    """ManiSkill restores a state by kinematics: agent_pos comes back to float32 rounding (the check allows 1e-5) and
+    an edge pixel may flip, so with the file's own settings nearly every cloud is bit-equal and every one is the same
+    point set within the replay's tolerance; everything but the clouds is copied. Fewer points give clouds of those."""
+    from datagen.replay import CLOUD_TOLERANCE_M, cloud_distance
+
+    src, _ = maniskill_dataset
+    digest = sha256(src)
+    same, fewer = tmp_path / "same.h5", tmp_path / "n256.h5"
+    r = run_cli("recloud", src, "--out", same)
+    assert r.returncode == 0, r.stderr
+    a, b = arrays(src), arrays(same)
+    assert a.keys() == b.keys()
+    clouds = [k for k in a if k.endswith("obs/point_cloud")]
+    assert all(np.array_equal(a[k], b[k]) for k in a if k not in clouds)  # actions, states, agent_pos, masks: copied
+    frames = [(x, y) for k in clouds for x, y in zip(a[k], b[k])]
+    assert sum(np.array_equal(x, y) for x, y in frames) >= 0.95 * len(frames), "most clouds come back bit for bit"
+    assert max(cloud_distance(x, y) for x, y in frames) <= CLOUD_TOLERANCE_M
+    r = run_cli("recloud", src, "--out", fewer, "--num-points", "256")
+    assert r.returncode == 0, r.stderr
+    c = arrays(fewer)
+    assert all(c[k].shape == (*a[k].shape[:1], 256, 3) for k in clouds)
+    assert all(np.array_equal(a[k], c[k]) for k in a if k not in clouds)
+    assert sha256(src) == digest  # the input is only read
