@@ -100,7 +100,7 @@ def print_summary(s: dict) -> None:
         print(f"  {d['demo']:<10}{d['length']:>8}{str(d['success']):>9}{d['success_step']:>9}{d['padded_frames']:>8}")
     print(f"\n  {'array':<18}{'shape (all demos)':<22}{'min':>12}{'max':>12}")
     for name, a in s["arrays"].items():
-        print(f"  {name:<18}{str(tuple(a['shape'])):<22}{a['min']:>12.4g}{a['max']:>12.4g}")
+        print(f"  {name:<24}{str(tuple(a['shape'])):<22}{a['min']:>12.4g}{a['max']:>12.4g}")
 
 
 def render(path: Path, demo: int, n_frames: int, out: Path) -> None:

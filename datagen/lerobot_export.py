@@ -18,6 +18,7 @@ dataset, the frame-weighted mean of the episodes', as LeRobot's aggregate_stats 
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from stamp_ms.data.hdf5_format import (
     demo_group,
     demo_keys,
     has_array,
+    obs_keys,
     open_dataset,
     read_array,
     read_info,
@@ -63,6 +65,8 @@ _COLUMNS = [("action", "actions", "float32"), ("observation.state", "obs/agent_p
             ("next.reward", "rewards", "float32"), ("next.done", "dones", "bool")]
 _OPTIONAL = {"observation.point_rgb", "observation.environment_state"}
 _AXES = {"observation.point_cloud": ["points", "xyz"], "observation.point_rgb": ["points", "rgb"]}
+IMAGE_PREFIX = "observation.images."  # + camera: obs/images/<camera>, LeRobot's image features (PNG in the parquet)
+_IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])  # Hugging Face datasets' Image, as LeRobot reads it
 _INDEX_FEATURES = {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
                    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index")}
 
@@ -110,7 +114,37 @@ def _features(demo: h5py.Group, src: Path) -> dict[str, dict[str, Any]]:
         features[column] = {"dtype": dtype, "shape": shape, "names": names}
     if len(features["observation.point_cloud"]["shape"]) != 2 or features["observation.point_cloud"]["shape"][1] != 3:
         raise DatasetError(f"{src}: obs/point_cloud has shape {array_shape(demo, 'obs/point_cloud')}; expected (T, N, 3)")
+    for key in obs_keys(demo):
+        if key.startswith("images/"):
+            features[IMAGE_PREFIX + key.removeprefix("images/")] = {
+                "dtype": "image", "shape": list(array_shape(demo, f"obs/{key}")[1:]), "names": ["height", "width", "channels"]}
     return {**features, **_INDEX_FEATURES}
+
+
+def _source_key(column: str) -> str:
+    """The HDF5 array behind a data column."""
+    if column.startswith(IMAGE_PREFIX):
+        return "obs/images/" + column.removeprefix(IMAGE_PREFIX)
+    return next(key for c, key, _ in _COLUMNS if c == column)
+
+
+def _png_column(frames: np.ndarray) -> pa.Array:
+    """(T, H, W, 3) uint8 as LeRobot's image column: one PNG per frame."""
+    from PIL import Image
+
+    def png(frame: np.ndarray) -> bytes:
+        buf = io.BytesIO()
+        Image.fromarray(frame).save(buf, format="PNG")
+        return buf.getvalue()
+
+    return pa.array([{"bytes": png(f), "path": None} for f in frames], type=_IMAGE_TYPE)
+
+
+def _lerobot_stats(column: str, stats: dict[str, np.ndarray], features: dict[str, dict[str, Any]]) -> dict[str, np.ndarray]:
+    """An image's statistics as LeRobot keeps them: per channel, of values in [0, 1], shaped (3, 1, 1)."""
+    if features[column]["dtype"] != "image":
+        return stats
+    return {k: v if k == "count" else (np.asarray(v, np.float64) / 255.0).reshape(-1, 1, 1) for k, v in stats.items()}
 
 
 def feature_stats(values: np.ndarray) -> dict[str, np.ndarray]:
@@ -152,8 +186,9 @@ def _write_data(root: Path, f: h5py.File, names: list[str], features: dict[str, 
     try:
         for ep, name in enumerate(names):
             demo = demo_group(f, name)
-            values = {c: read_array(demo, key, finite=True).astype(dtype, copy=False)
-                      for c, key, dtype in _COLUMNS if c in features}
+            values = {c: read_array(demo, _source_key(c), finite=True).astype(ft["dtype"] if ft["dtype"] != "image" else np.uint8,
+                                                                             copy=False)
+                      for c, ft in features.items() if c not in _INDEX_FEATURES}
             shapes = {c: list(v.shape[1:]) or [1] for c, v in values.items()}
             changed = {c: shape for c, shape in shapes.items() if shape != features[c]["shape"]}
             if changed:
@@ -165,7 +200,8 @@ def _write_data(root: Path, f: h5py.File, names: list[str], features: dict[str, 
             frame = np.arange(t, dtype=np.int64)
             values.update(timestamp=(frame / fps).astype(np.float32), frame_index=frame, index=start + frame,
                           episode_index=np.full(t, ep, dtype=np.int64), task_index=np.zeros(t, dtype=np.int64))
-            table = pa.table({c: _column(values[c], ft["dtype"]) for c, ft in features.items()})
+            table = pa.table({c: _png_column(values[c]) if ft["dtype"] == "image" else _column(values[c], ft["dtype"])
+                              for c, ft in features.items()})
             if writer is not None and (file_bytes + table.nbytes) / 2**20 > max_mb:  # this file is full: the next one
                 writer.close()
                 writer, file_bytes = None, 0
@@ -181,7 +217,8 @@ def _write_data(root: Path, f: h5py.File, names: list[str], features: dict[str, 
             episodes.append({"episode_index": ep, "tasks": [task], "length": t,
                              "data/chunk_index": chunk, "data/file_index": file,
                              "dataset_from_index": start, "dataset_to_index": start + t,
-                             **{f"stats/{c}/{k}": v.tolist() for c, s in stats.items() for k, v in s.items()},
+                             **{f"stats/{c}/{k}": v.tolist() for c, s in stats.items()
+                                for k, v in _lerobot_stats(c, s, features).items()},
                              "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
             demos.append({"demo": name, **{k: v for k, v in demo_attrs(demo).items() if k != "num_samples"}})
             start += t
@@ -199,7 +236,7 @@ def _write_meta(root: Path, info: DatasetInfo, f: h5py.File, features: dict[str,
     (root / EPISODES_PATH).parent.mkdir(parents=True)
     pd.DataFrame({"task_index": [0]}, index=pd.Index([info.task], name="task")).to_parquet(meta / "tasks.parquet")
     pq.write_table(pa.Table.from_pylist(episodes), root / EPISODES_PATH, compression="snappy")
-    serialised = {c: {k: v.tolist() for k, v in s.items()} for c, s in stats.items()}
+    serialised = {c: {k: v.tolist() for k, v in _lerobot_stats(c, s, features).items()} for c, s in stats.items()}
     (meta / "stats.json").write_text(json.dumps(serialised, indent=2))
     index = {d["demo"]: i for i, d in enumerate(demos)}
     masks = {split: [index[n] for n in names if n in index] for split, names in read_masks(f).items()}

@@ -10,8 +10,8 @@ from stamp_ms.errors import StampError
 
 
 def add_observation_arguments(g: argparse._ActionsContainer) -> None:
-    """--obs-preset, then --camera, --width, --height, --num-points, --crop-low/--crop-high, --rgb, --remove-outliers
-    over it (defaults: the suite's)."""
+    """--obs-preset, then --camera, --width, --height, --num-points, --crop-low/--crop-high, --rgb, --images,
+    --remove-outliers over it (defaults: the suite's)."""
     g.add_argument("--obs-preset",
                    help="named observation settings to start from (default: the suite's default), or metaworld's "
                         "with-table (the previous default: 128 x 128, the table top kept); the options below override it")
@@ -22,8 +22,21 @@ def add_observation_arguments(g: argparse._ActionsContainer) -> None:
     g.add_argument("--crop-low", type=finite_float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box low corner, world frame (m)")
     g.add_argument("--crop-high", type=finite_float, nargs=3, metavar=("X", "Y", "Z"), help="workspace box high corner, world frame (m)")
     g.add_argument("--rgb", action="store_true", help="also store point colours (obs/point_rgb)")
+    g.add_argument("--images", type=camera_list, metavar="CAMERA[,CAMERA]",
+                   help="also store each camera's RGB image (width x height, uint8) under obs/images/<camera>, for image "
+                        "policies; 'none' stores none (default: none, or the input file's when reclouding)")
     g.add_argument("--remove-outliers", action="store_true",
                    help="drop stray points with Open3D's statistical outlier removal (20 neighbours, 2 std) before sampling")
+
+
+def camera_list(text: str) -> tuple[str, ...]:
+    """`corner,topview` -> ("corner", "topview"); `none` -> ()."""
+    names = tuple(c.strip() for c in text.split(","))
+    if names == ("none",):
+        return ()
+    if not all(names) or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"expected distinct camera names separated by commas, got {text!r}")
+    return names
 
 
 def obs_config_from_args(suite: str, args: argparse.Namespace, task: str | None = None,
@@ -42,6 +55,7 @@ def obs_config_from_args(suite: str, args: argparse.Namespace, task: str | None 
         "num_points": args.num_points,
         "crop_low": tuple(args.crop_low) if args.crop_low else None,
         "crop_high": tuple(args.crop_high) if args.crop_high else None,
+        "images": getattr(args, "images", None),
     }
     kwargs = {**d.__dict__, **{k: v for k, v in overrides.items() if v is not None}, "rgb": args.rgb or d.rgb,
               "remove_outliers": args.remove_outliers or d.remove_outliers}

@@ -4,7 +4,7 @@
   python datagen/recloud.py IN.h5 --out OUT.h5 --camera corner3 --width 128 --height 128 --rgb
 
 Observation options not given keep the input file's own values (--obs-preset starts from a suite preset
-instead). Everything but obs/point_cloud (and obs/point_rgb) is copied; agent_pos and full_state are
+instead). Everything but obs/point_cloud (and obs/point_rgb, obs/images/*) is copied; agent_pos and full_state are
 recomputed from each restored state and must equal the stored ones (ManiSkill's: within 1e-5, as its
 restore places links by kinematics), else the file is refused. MetaWorld and ManiSkill files recloud;
 Adroit's cannot (its step observes what its stored states do not hold). Writing is
@@ -54,7 +54,12 @@ from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.output_lock import exclusive_output
 from stamp_ms.provenance import package_versions, provenance
 
-NEW_OBS_KEYS = ("point_cloud", "point_rgb")  # what a recloud writes anew; every other array is copied
+NEW_OBS_KEYS = ("point_cloud", "point_rgb")  # what a recloud writes anew, with images/<camera>; every other array is copied
+
+
+def rendered(key: str) -> bool:
+    """Whether obs/`key` is rendered from the state (a cloud, its colours, a camera image), so a recloud makes it anew."""
+    return key in NEW_OBS_KEYS or key.startswith("images/")
 CHECKED_OBS_KEYS = ("agent_pos", "full_state")  # recomputed from the restored state and compared with the stored
 
 
@@ -172,14 +177,15 @@ def recloud_demo(env: PointCloudEnv, src: Source, index: int, parts: RecloudPart
             for k, old in stored.items():
                 if not (np.array_equal(obs[k], old[t]) or (src.atol and np.allclose(obs[k], old[t], rtol=0, atol=src.atol))):
                     raise _mismatch(src.path, name, k, t, obs[k], old[t])
-            for k in NEW_OBS_KEYS:
-                if k in obs:
-                    frames.setdefault(k, []).append(obs[k])
+            for k, v in obs.items():
+                if rendered(k):
+                    frames.setdefault(k, []).append(v)
             padded.append(int(obs["num_padded"]))
         p = np.asarray(padded)
         write_demo_copy(parts.demo_path(index), g, {k: np.stack(v) for k, v in frames.items()},
                         {"camera": env.camera_pose().to_dict(), "padded_frames": int((p > 0).sum()),
-                         "max_padded_points": int(p.max())}, drop=NEW_OBS_KEYS)  # stored rgb without --rgb: dropped
+                         "max_padded_points": int(p.max())},
+                        drop=[k for k in obs_keys(g) if rendered(k)])  # stored rgb or images not asked for: dropped
     return len(states), int((p > 0).sum())
 
 

@@ -32,6 +32,7 @@ class ObsConfig:
     crop_high: tuple[float, float, float] = (1.0, 1.0, 1.0)
     rgb: bool = False
     remove_outliers: bool = False  # Open3D statistical outlier removal after the crop (20 neighbours, 2 std)
+    images: tuple[str, ...] = ()  # cameras whose RGB images (width x height, uint8) go beside the cloud: obs/images/<camera>
 
     def __post_init__(self) -> None:
         if self.num_points < 1:
@@ -41,6 +42,9 @@ class ObsConfig:
         # Normalise lists (from JSON) to tuples so configs compare equal.
         object.__setattr__(self, "crop_low", tuple(float(v) for v in self.crop_low))
         object.__setattr__(self, "crop_high", tuple(float(v) for v in self.crop_high))
+        object.__setattr__(self, "images", tuple(str(c) for c in self.images))
+        if len(set(self.images)) != len(self.images) or not all(self.images):
+            raise ValueError(f"images must name distinct cameras, got {list(self.images)}")
         CropBox(self.crop_low, self.crop_high)  # validates the box
 
 

@@ -41,6 +41,7 @@ class EnvSpec:
         d = asdict(self)
         d["obs"]["crop_low"] = list(self.obs.crop_low)
         d["obs"]["crop_high"] = list(self.obs.crop_high)
+        d["obs"]["images"] = list(self.obs.images)
         return d
 
     @classmethod

@@ -83,6 +83,7 @@ WORKSPACE_VIEWS: dict[str, WorkspaceView] = {
     "PullCubeTool-v1": _WIDE,
     "StackPyramid-v1": _WIDE,
 }
+RENDER_CAMERA = "render_camera"  # ManiSkill's human render camera (render_mode "rgb_array"): images, not clouds
 CAMERAS = ("workspace", "base_camera")  # ours, or ManiSkill's own pose and field of view (at our resolution)
 
 # The crop keeps the space above the table in front of the robot. The robot stands at x = -0.615: its
@@ -235,6 +236,11 @@ class ManiSkillEnv(PointCloudEnv):
         if obs_config.camera not in CAMERAS:
             raise StampError(f"maniskill camera {obs_config.camera!r} is unknown; cameras: {', '.join(CAMERAS)} "
                              "(workspace: our per-task pose; base_camera: ManiSkill's own)")
+        unknown = [c for c in obs_config.images if c not in (obs_config.camera, RENDER_CAMERA)]
+        if unknown:
+            raise StampError(f"maniskill images {unknown} are not cameras of this env; its cameras are the cloud's "
+                             f"({obs_config.camera}, at {obs_config.width} x {obs_config.height}) and {RENDER_CAMERA} "
+                             "(ManiSkill's human render camera, the videos' view)")
         self.control_mode, self.sim_backend = control_mode, sim_backend
         self.robot_uids = robot_uids or self.default_robot(task)
         self.env_kwargs = env_kwargs(task, obs_config, control_mode, sim_backend, self.robot_uids)
@@ -413,6 +419,9 @@ class ManiSkillEnv(PointCloudEnv):
         }
         if cloud.rgb is not None:
             obs["point_rgb"] = cloud.rgb
+        for name in self.obs_config.images:  # the cloud camera's colours are its image, row by row: no extra render
+            obs[f"images/{name}"] = (render_camera_rgb(self._sim)[0] if name == RENDER_CAMERA else
+                                     pc["rgb"][0].cpu().numpy().reshape(self.obs_config.height, self.obs_config.width, 3))
         return obs
 
     def point_groups(self) -> dict[str, int]:

@@ -18,13 +18,19 @@ from stamp_ms.errors import StampError
 from stamp_ms.pointcloud import CameraPose, CropBox, SampledCloud, depth_to_world_points, make_cloud
 
 
+def _camera_id(model: mujoco.MjModel, name: str) -> int:
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+    if cam < 0:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise StampError(f"camera {name!r} is not in this model; cameras: {', '.join(names)}")
+    return cam
+
+
 class MujocoDepthCamera:
     def __init__(self, model: mujoco.MjModel, config: ObsConfig) -> None:
         self.config = config
-        self.cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, config.camera)
-        if self.cam_id < 0:
-            names = [model.camera(i).name for i in range(model.ncam)]
-            raise StampError(f"camera {config.camera!r} is not in this model; cameras: {', '.join(names)}")
+        self.cam_id = _camera_id(model, config.camera)
+        self.image_cams = {name: _camera_id(model, name) for name in config.images}  # obs/images/<name>
         self.model = model
         self.fovy = float(model.cam_fovy[self.cam_id])
         self.box = CropBox(config.crop_low, config.crop_high)
@@ -55,15 +61,17 @@ class MujocoDepthCamera:
         r.disable_depth_rendering()
         return depth
 
-    def render_rgb(self, data: mujoco.MjData, upright: bool = False, shadows: bool = True) -> np.ndarray:
-        """The colour image, pixel-aligned with `render_depth`; `upright` turns it 180 degrees when the
-        camera's image-up axis points below the horizon (MetaWorld's corner cameras), for people to look at.
-        `shadows=False` renders ~3x faster on Mesa's software rasteriser (80 -> 25 ms at 128x128)."""
+    def render_rgb(self, data: mujoco.MjData, upright: bool = False, shadows: bool = True, camera: int | None = None) -> np.ndarray:
+        """The colour image of the cloud's camera (or of camera id `camera`), pixel-aligned with `render_depth`;
+        `upright` turns it 180 degrees when the camera's image-up axis points below the horizon (MetaWorld's corner
+        cameras), for people to look at. `shadows=False` renders ~3x faster on Mesa's software rasteriser
+        (80 -> 25 ms at 128x128)."""
+        cam = self.cam_id if camera is None else camera
         r = self._renderer
         r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
-        r.update_scene(data, camera=self.cam_id)
+        r.update_scene(data, camera=cam)
         img = r.render().copy()
-        if upright and data.cam_xmat[self.cam_id].reshape(3, 3)[2, 1] < 0:  # column 1 = the camera's up axis in world
+        if upright and data.cam_xmat[cam].reshape(3, 3)[2, 1] < 0:  # column 1 = the camera's up axis in world
             img = img[::-1, ::-1].copy()
         return img
 
@@ -102,6 +110,8 @@ class MujocoDepthCamera:
         }
         if cloud.rgb is not None:
             obs["point_rgb"] = cloud.rgb
+        for name, cam in self.image_cams.items():  # upright and with shadows: as a person, or an image encoder, sees it
+            obs[f"images/{name}"] = self.render_rgb(data, upright=True, camera=cam)
         return obs
 
     def close(self) -> None:

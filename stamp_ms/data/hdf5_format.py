@@ -4,6 +4,7 @@
       demo_K/              attrs: num_samples, seed, success, expert, ...
         actions (T, D_a)  rewards (T,)  dones (T,)  states (T, D_sim)  [final_state (D_sim,)]
         obs/point_cloud (T, N, 3)  obs/agent_pos (T, D_s)  obs/full_state (T, D_f)  [obs/point_rgb]
+        [obs/images/<camera> (T, H, W, 3) uint8]
     mask/train, mask/valid  demo names
 
 Files are written to a temporary name and renamed into place, so a reader
@@ -152,7 +153,7 @@ def read_dataset(demo: h5py.Group, key: str) -> h5py.Dataset:
     try:
         return demo[key]
     except KeyError:
-        have = sorted(k for k in demo if k != "obs") + [f"obs/{k}" for k in demo.get("obs", {})]
+        have = sorted(k for k in demo if k != "obs") + [f"obs/{k}" for k in obs_keys(demo)]
         raise _demo_error(demo, f"has no {key} (it has {', '.join(have) or 'no arrays'}); the demo is incomplete") from None
 
 
@@ -164,14 +165,14 @@ def _demo_error(demo: h5py.Group, problem: str, key: str | None = None) -> Datas
 
 
 def read_episode(group: h5py.Group, keys: Iterable[str] | None = None) -> Episode:
-    obs_keys = list(keys) if keys is not None else list(group["obs"].keys())
+    keys = list(keys) if keys is not None else obs_keys(group)
     return Episode(
         actions=read_array(group, "actions"),
         rewards=read_array(group, "rewards"),
         dones=read_array(group, "dones"),
         states=read_array(group, "states") if "states" in group else None,
         final_state=read_array(group, "final_state") if "final_state" in group else None,
-        obs={k: read_array(group, f"obs/{k}") for k in obs_keys},
+        obs={k: read_array(group, f"obs/{k}") for k in keys},
         attrs={k: decode_attr(v) for k, v in group.attrs.items()},
     )
 
@@ -203,8 +204,12 @@ def demo_at(f: h5py.File, index: int) -> tuple[str, h5py.Group]:
 
 
 def obs_keys(demo: h5py.Group) -> list[str]:
-    """The observation arrays a demo stores (point_cloud, agent_pos, ...)."""
-    return list(demo.get("obs", {}).keys())
+    """The observation arrays a demo stores, as paths under obs/ (point_cloud, agent_pos, images/corner2, ...)."""
+    if "obs" not in demo:
+        return []
+    keys: list[str] = []
+    demo["obs"].visititems(lambda name, node: keys.append(name) if isinstance(node, h5py.Dataset) else None)
+    return keys
 
 
 def has_array(demo: h5py.Group, key: str) -> bool:
@@ -352,7 +357,8 @@ def write_demo_copy(path: str | os.PathLike, demo: h5py.Group, new_obs: dict[str
         obs = group.create_group("obs")
         for k in obs_keys(demo):
             if k not in drop:
-                demo.file.copy(demo[f"obs/{k}"], obs, name=k)
+                parent, _, leaf = k.rpartition("/")  # images/<camera> sits in a group of its own
+                demo.file.copy(demo[f"obs/{k}"], obs.require_group(parent) if parent else obs, name=leaf)
         for k, arr in new_obs.items():
             _put(obs, k, arr)
         for k, v in attrs.items():

@@ -123,3 +123,38 @@ def test_empty_crop_is_an_error_and_writes_no_output(tmp_path):
 def test_list_tasks():
     r = run_cli("collect", "--list-tasks")
     assert r.returncode == 0 and len(r.stdout.split()) == 50
+
+
+def test_images_beside_the_clouds_are_stored_inspected_and_exported(tmp_path):
+    """--images: each camera's uint8 RGB frames under obs/images/<camera>, upright, beside an unchanged cloud; the
+    summary lists them and the LeRobot export carries them as image features (one PNG per frame)."""
+    import io
+    import json
+
+    import pyarrow.parquet as pq
+    from PIL import Image
+
+    out = tmp_path / "reach.h5"
+    r = run_cli("collect", "--task", "reach", "--episodes", "1", "--max-steps", "50", "--width", "64", "--height", "64",
+                "--num-points", "64", "--images", "corner,topview", "--valid-fraction", "0", "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert CollectConfig.from_dict(read_info(out).config).obs.images == ("corner", "topview")
+    with h5py.File(out, "r") as f:
+        corner, top = f["data/demo_0/obs/images/corner"][()], f["data/demo_0/obs/images/topview"][()]
+        cloud = f["data/demo_0/obs/point_cloud"]
+        assert corner.shape == top.shape == (cloud.shape[0], 64, 64, 3) and corner.dtype == np.uint8
+        assert not np.array_equal(corner, top) and not np.array_equal(corner[0], corner[-1])  # two views; the arm moves
+    s = run_cli("inspect_dataset", out, "--json")
+    assert s.returncode == 0, s.stderr
+    assert json.loads(s.stdout)["arrays"]["obs/images/corner"]["shape"] == [cloud.shape[0], 64, 64, 3]
+    lerobot = tmp_path / "lerobot"
+    r = run_cli("convert", "--to", "lerobot", out, "--out", lerobot)
+    assert r.returncode == 0, r.stderr
+    info = json.loads((lerobot / "meta/info.json").read_text())
+    assert info["features"]["observation.images.topview"] == {"dtype": "image", "shape": [64, 64, 3],
+                                                              "names": ["height", "width", "channels"]}
+    column = pq.read_table(next((lerobot / "data").rglob("*.parquet"))).column("observation.images.topview")
+    back = np.stack([np.asarray(Image.open(io.BytesIO(cell["bytes"]))) for cell in column.to_pylist()])
+    assert np.array_equal(back, top)
+    stats = json.loads((lerobot / "meta/stats.json").read_text())["observation.images.topview"]
+    assert np.allclose(np.asarray(stats["mean"]).reshape(3), top.reshape(-1, 3).mean(0) / 255)  # LeRobot's (3, 1, 1) in [0, 1]

@@ -200,3 +200,23 @@ def test_a_maniskill_file_reclouds_with_its_own_settings_and_with_others(maniski
     assert all(c[k].shape == (*a[k].shape[:1], 256, 3) for k in clouds)
     assert all(np.array_equal(a[k], c[k]) for k in a if k not in clouds)
     assert sha256(src) == digest  # the input is only read
+
+
+def test_images_are_added_to_a_stored_file_and_an_unknown_camera_is_named(source, tmp_path):
+    src, digest, _ = source
+    out = tmp_path / "with_images.h5"
+    r = run_cli("recloud", src, "--out", out, "--images", "corner3")
+    assert r.returncode == 0, r.stderr
+    a, b = arrays(src), arrays(out)
+    assert set(b) - set(a) == {"data/demo_0/obs/images/corner3", "data/demo_1/obs/images/corner3"}
+    assert all(np.array_equal(a[k], b[k]) for k in a)  # the clouds too: the file's own settings otherwise
+    from stamp_ms.data import read_info
+
+    size = read_info(src).config["obs"]
+    assert b["data/demo_0/obs/images/corner3"].shape[1:] == (size["height"], size["width"], 3)  # the file's camera size
+    again = tmp_path / "images_again.h5"
+    assert run_cli("recloud", out, "--out", again).returncode == 0  # a file with images keeps them, re-rendered exactly
+    assert np.array_equal(arrays(again)["data/demo_1/obs/images/corner3"], b["data/demo_1/obs/images/corner3"])
+    r = run_cli("recloud", src, "--out", tmp_path / "bad.h5", "--images", "corner9")
+    assert r.returncode != 0 and "camera 'corner9' is not in this model; cameras: " in r.stderr, r.stderr
+    assert sha256(src) == digest and not (tmp_path / "bad.h5").exists()

@@ -110,3 +110,21 @@ def test_bad_task_camera_and_options_fail_clearly():
         from envs.base import ObsConfig
 
         make_env("maniskill", "PickCube-v1", ObsConfig(camera="hand"))
+
+
+def test_images_are_the_cloud_cameras_colours_and_the_render_camera():
+    """--images in ManiSkill: the cloud's camera (its colours, row by row: no extra render) and the videos' render
+    camera; any other name is refused with the cameras there are."""
+    import dataclasses
+
+    obs_cfg = suite_class("maniskill").default_obs_config("PickCube-v1")
+    with make_env("maniskill", "PickCube-v1", dataclasses.replace(obs_cfg, images=("workspace", "render_camera"))) as env:
+        obs = env.reset(7)
+        own, render = obs["images/workspace"], obs["images/render_camera"]
+        assert own.shape == (obs_cfg.height, obs_cfg.width, 3) and own.dtype == np.uint8 and own.std() > 10
+        assert render.dtype == np.uint8 and render.shape[-1] == 3 and render.shape[0] >= 256
+        assert np.array_equal(env.last_raw_obs["pointcloud"]["rgb"][0].cpu().numpy().reshape(own.shape), own)
+        stepped = env.step(np.zeros(env.action_dim, np.float32)).obs
+        assert set(stepped) >= {"images/workspace", "images/render_camera"}
+    with pytest.raises(StampError, match=r"images \['hand'\] are not cameras of this env"):
+        make_env("maniskill", "PickCube-v1", dataclasses.replace(obs_cfg, images=("hand",)))

@@ -42,7 +42,8 @@ def rollout_spec(checkpoint: dict[str, Any], source: str = "the checkpoint", max
     """The environment a checkpoint's policy was trained for; `max_steps` overrides the suite's default length."""
     dataset = checkpoint.get("dataset") or {}
     spec = EnvSpec.from_config(dataset.get("config") or {}, source)
-    return dataclasses.replace(spec, max_steps=max_steps or default_max_steps(dataset, spec))
+    return dataclasses.replace(spec, max_steps=max_steps or default_max_steps(dataset, spec),
+                               obs=dataclasses.replace(spec.obs, images=()))  # the policies read clouds: no images rendered
 
 
 def runs_to_limit(spec: EnvSpec) -> bool:
