@@ -20,6 +20,8 @@ SUITE_MODULES: dict[str, str] = {
     "maniskill": "envs.maniskill_env",
 }
 SUITES: tuple[str, ...] = tuple(sorted(SUITE_MODULES))
+# suite name -> "module:class" of its GPU-simulated batched env (E scenes in one process); the others run in workers
+GPU_BATCHED: dict[str, str] = {"maniskill": "envs.maniskill_batched:ManiSkillBatchedEnv"}
 
 _CLASSES: dict[str, type[PointCloudEnv]] = {}
 
@@ -39,6 +41,15 @@ def suite_class(suite: str) -> type[PointCloudEnv]:
     if suite not in _CLASSES:
         importlib.import_module(SUITE_MODULES[suite])
     return _CLASSES[suite]
+
+
+def gpu_batched_class(suite: str) -> type | None:
+    """The suite's GPU-simulated batched env class (imported on first use), or None if it has none."""
+    suite_class(suite)  # an unknown suite says so
+    if suite not in GPU_BATCHED:
+        return None
+    module, name = GPU_BATCHED[suite].split(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def make_env(suite: str, task: str, obs_config: ObsConfig | None = None, env_options: dict[str, Any] | None = None) -> PointCloudEnv:

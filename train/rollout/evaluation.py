@@ -22,7 +22,7 @@ import torch
 
 from envs.batched import BatchedEnv
 from envs.env_spec import EnvSpec
-from envs.registry import suite_class
+from envs.registry import GPU_BATCHED, gpu_batched_class, suite_class
 from envs.seeding import EVAL_STREAM, episode_seed
 from envs.worker_pool import WorkerPoolEnv
 from stamp_ms.errors import StampError
@@ -60,15 +60,15 @@ def make_batched_env(spec: EnvSpec, num_envs: int, sim: str = "auto", device: st
     cuda = torch.device(device).type == "cuda"
     if sim not in ("auto", "workers", "gpu"):
         raise StampError(f"--sim must be auto, workers or gpu, got {sim!r}")
+    has_gpu = spec.suite in GPU_BATCHED
     if sim == "auto":
-        sim = "gpu" if spec.suite == "maniskill" and cuda else "workers"
+        sim = "gpu" if has_gpu and cuda else "workers"
     if sim == "workers":
         return WorkerPoolEnv(spec, num_envs)
-    if spec.suite != "maniskill":
-        raise StampError(f"--sim gpu runs ManiSkill's GPU simulation; suite {spec.suite!r} runs in worker processes (--sim workers)")
-    from envs.maniskill_batched import ManiSkillBatchedEnv  # imports ManiSkill: only when asked for
-
-    return ManiSkillBatchedEnv(spec, num_envs, device=device)
+    if not has_gpu:
+        raise StampError(f"--sim gpu runs a suite's GPU simulation, which only {', '.join(GPU_BATCHED)} has; suite "
+                         f"{spec.suite!r} runs in worker processes (--sim workers)")
+    return gpu_batched_class(spec.suite)(spec, num_envs, device=device)  # imports the simulator: only when asked for
 
 
 class RolloutEvaluator:
