@@ -6,7 +6,7 @@ STAMP := .venv/.stamp-installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup lint test test-fast demo bench clean-demo
+.PHONY: setup lint test test-fast demo demo-maniskill bench clean-demo
 
 setup: $(STAMP)
 
@@ -45,8 +45,22 @@ demo: setup
 	    --video $(DEMO)/videos --video-episodes 3 --json $(DEMO)/eval.json
 	@echo "report: $(DEMO)/eval.json, $(DEMO)/stamp/learning_curve.png, $(DEMO)/stamp/results.json, $(DEMO)/videos/"
 
+# ManiSkill end to end on 2 CPU cores: collect 30 motion-planned PushCube demos, train the tiny STAMP with the demo's
+# settings above for 1000 steps (held-out action error every 5 epochs, no rollouts while training), then evaluate 20
+# episodes in 2 worker processes: success_once and success_at_end, videos from the 512-px render camera.
+DEMO_MS := runs/demo-maniskill
+demo-maniskill: setup
+	$(PY) datagen/collect.py --suite maniskill --task PushCube-v1 --episodes 30 --workers 2 --out $(DEMO_MS)/push-cube.h5
+	$(PY) datagen/inspect_dataset.py $(DEMO_MS)/push-cube.h5 --render $(DEMO_MS)/push-cube.png
+	$(PY) train/run.py --data $(DEMO_MS)/push-cube.h5 --policy stamp --preset tiny --steps 1000 --batch-size 64 --stretch 16 \
+	    --lr 2e-3 --warmup-steps 50 --cfm-delta-t 0.1 --eval-every 5 --rollout-episodes 0 \
+	    --final-episodes 0 --out $(DEMO_MS)/stamp $(if $(wildcard $(DEMO_MS)/stamp/latest.pt),--resume)
+	$(PY) train/eval.py --ckpt $(DEMO_MS)/stamp/latest.pt --episodes 20 --num-envs 2 --seed 0 \
+	    --video $(DEMO_MS)/videos --video-episodes 3 --json $(DEMO_MS)/eval.json
+	@echo "report: $(DEMO_MS)/eval.json, $(DEMO_MS)/stamp/learning_curve.png, $(DEMO_MS)/stamp/results.json, $(DEMO_MS)/videos/"
+
 bench: setup
 	$(PY) bench/collect_speed.py --json runs/bench/datagen.json
 
 clean-demo:
-	rm -rf runs/demo
+	rm -rf runs/demo runs/demo-maniskill

@@ -58,9 +58,12 @@ def test_options_build_each_policys_own_preset():
     args = parse("--grad-clip", "1.0", "--bf16")
     assert args.grad_clip == 1.0 and args.bf16 and parse().grad_clip is None and not parse().bf16
     makefile = (Path(REPO) / "Makefile").read_text()
-    line = re.search(r"train/run\.py (.*?)\$\(if", makefile, re.S).group(1).replace("\\\n", " ")
-    demo = build_parser().parse_args(line.replace("$(DEMO)/button-press.h5", __file__).replace("$(DEMO)", "runs/demo").split() + ["--resume"])
-    assert demo.cfm_delta_t == 0.1 and demo.lr == 2e-3 and demo.stretch == 16
+    lines = [m.replace("\\\n", " ") for m in re.findall(r"train/run\.py (.*?)\$\(if", makefile, re.S)]
+    assert len(lines) == 2  # make demo, make demo-maniskill: both parse, with the same learning settings
+    for line in lines:
+        line = re.sub(r"\$\(DEMO(_MS)?\)/[\w-]+\.h5", __file__, line).replace("$(DEMO_MS)", "runs/demo-maniskill")
+        demo = build_parser().parse_args(line.replace("$(DEMO)", "runs/demo").split() + ["--resume"])
+        assert demo.cfm_delta_t == 0.1 and demo.lr == 2e-3 and demo.stretch == 16
     assert parse().stretch == TrainConfig.stretch == 4  # docs/stretch-study.md
 
 
