@@ -54,6 +54,10 @@ class CollectConfig(EnvSpec):
 
     seed: int = 0
 
+    def to_dict(self) -> dict[str, Any]:
+        d = super().to_dict()
+        return {k: d[k] for k in ("suite", "task", "obs", "max_steps", "seed", "env_options")}  # the order files have
+
     @classmethod
     def from_dict(cls, d: dict[str, Any], **fields: Any) -> "CollectConfig":
         """Also reads configs of files written before a field existed: it takes its default (as they were made)."""

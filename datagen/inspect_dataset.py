@@ -98,7 +98,7 @@ def print_summary(s: dict) -> None:
     print(f"\n  {'demo':<10}{'length':>8}{'success':>9}{'at step':>9}{'padded':>8}")
     for d in s["demos"]:
         print(f"  {d['demo']:<10}{d['length']:>8}{str(d['success']):>9}{d['success_step']:>9}{d['padded_frames']:>8}")
-    print(f"\n  {'array':<18}{'shape (all demos)':<22}{'min':>12}{'max':>12}")
+    print(f"\n  {'array':<24}{'shape (all demos)':<22}{'min':>12}{'max':>12}")
     for name, a in s["arrays"].items():
         print(f"  {name:<24}{str(tuple(a['shape'])):<22}{a['min']:>12.4g}{a['max']:>12.4g}")
 

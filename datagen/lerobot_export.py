@@ -140,6 +140,16 @@ def _png_column(frames: np.ndarray) -> pa.Array:
     return pa.array([{"bytes": png(f), "path": None} for f in frames], type=_IMAGE_TYPE)
 
 
+def _image_stats(frames: np.ndarray, max_frames: int = 100, max_side: int = 96) -> dict[str, np.ndarray]:
+    """An episode's per-channel image statistics from a sample, as LeRobot estimates them: at most `max_frames` frames,
+    each strided to at most `max_side` pixels a side (a 512-px ManiSkill episode would otherwise take gigabytes);
+    `count` stays the episode's frames, which weight the pooling."""
+    t, h, w = frames.shape[:3]
+    stride = -(-max(h, w) // max_side)
+    stats = feature_stats(frames[::-(-t // max_frames), ::stride, ::stride])
+    return {**stats, "count": np.array([t])}
+
+
 def _lerobot_stats(column: str, stats: dict[str, np.ndarray], features: dict[str, dict[str, Any]]) -> dict[str, np.ndarray]:
     """An image's statistics as LeRobot keeps them: per channel, of values in [0, 1], shaped (3, 1, 1)."""
     if features[column]["dtype"] != "image":
@@ -212,7 +222,7 @@ def _write_data(root: Path, f: h5py.File, names: list[str], features: dict[str, 
                 writer = pq.ParquetWriter(path, table.schema, compression="snappy")
             writer.write_table(table)  # one row group per episode
             file_bytes += table.nbytes
-            stats = {c: feature_stats(values[c]) for c in features}
+            stats = {c: feature_stats(values[c]) if features[c]["dtype"] != "image" else _image_stats(values[c]) for c in features}
             per_episode.append(stats)
             episodes.append({"episode_index": ep, "tasks": [task], "length": t,
                              "data/chunk_index": chunk, "data/file_index": file,

@@ -31,6 +31,7 @@ from datagen.collect import check_output_path
 from datagen.collection import CollectConfig
 from datagen.obs_options import add_observation_arguments, obs_config_from_args
 from envs import ObsConfig, PointCloudEnv, suite_class
+from envs.env_spec import obs_to_dict
 from stamp_ms.atomic_files import is_disk_full
 from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_file, run_main
 from stamp_ms.config_diff import config_differences
@@ -118,7 +119,16 @@ def read_source(path: Path) -> Source:
 
 def recloud_settings(src: Source, obs: ObsConfig) -> dict[str, Any]:
     """What decides the output: the source's bytes and the new observation config; checked on resume."""
-    return {"recloud_of": src.sha256, "obs": dataclasses.replace(src.cfg, obs=obs).to_dict()["obs"]}
+    return {"recloud_of": src.sha256, "obs": obs_to_dict(obs)}
+
+
+def migrated_settings(settings: dict[str, Any]) -> dict[str, Any]:
+    """Stored recloud settings as today's code writes them (an observation field added since takes its default), so
+    an older output or parts folder is compared field by field."""
+    try:
+        return {**settings, "obs": obs_to_dict(ObsConfig(**settings["obs"]))}
+    except (KeyError, TypeError, ValueError):
+        return settings
 
 
 # ---- the parts directory ----------------------------------------------------
@@ -135,7 +145,7 @@ class RecloudParts:
         return self.folder.exists()
 
     def open(self, settings: dict[str, Any]) -> None:
-        self.folder.open(settings)
+        self.folder.open(settings, migrate=migrated_settings)
 
     def demo_path(self, index: int) -> Path:
         return self.folder.path(f"demo_{index:06d}.h5")
@@ -213,7 +223,7 @@ def existing_output(out: Path, settings: dict[str, Any], src: Source) -> bool:
     if not made:
         raise DatasetError(f"{out} already exists and is not a recloud of {src.path}; it was left untouched. "
                            "Choose another --out, or delete the file.")
-    old = {"recloud_of": made.get("source_sha256"), "obs": a.get("config", {}).get("obs")}
+    old = migrated_settings({"recloud_of": made.get("source_sha256"), "obs": a.get("config", {}).get("obs")})
     diffs = config_differences(old, settings)
     if diffs:
         raise DatasetError(
@@ -307,7 +317,7 @@ def _assemble(src: Source, obs: ObsConfig, out: Path, parts: RecloudParts, comma
             "recloud": made,
             **provenance(command),
         },
-        masks=masks,
+        masks=masks or None,  # a source without a split gets a fresh one
     )
 
 

@@ -32,7 +32,8 @@ class ObsConfig:
     crop_high: tuple[float, float, float] = (1.0, 1.0, 1.0)
     rgb: bool = False
     remove_outliers: bool = False  # Open3D statistical outlier removal after the crop (20 neighbours, 2 std)
-    images: tuple[str, ...] = ()  # cameras whose RGB images (width x height, uint8) go beside the cloud: obs/images/<camera>
+    images: tuple[str, ...] = ()  # cameras whose RGB images (uint8, width x height) go beside the cloud: obs/images/<camera>
+    # (ManiSkill's render_camera at its own size)
 
     def __post_init__(self) -> None:
         if self.num_points < 1:

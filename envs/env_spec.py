@@ -20,6 +20,15 @@ from stamp_ms.errors import StampError
 S = TypeVar("S", bound="EnvSpec")
 
 
+def obs_to_dict(obs: ObsConfig) -> dict[str, Any]:
+    """An observation config as files store it (JSON-able). `images` only when some are asked for, so a file without
+    images says what files said before that option existed."""
+    d = {**asdict(obs), "crop_low": list(obs.crop_low), "crop_high": list(obs.crop_high), "images": list(obs.images)}
+    if not obs.images:
+        del d["images"]
+    return d
+
+
 @dataclass(frozen=True)
 class EnvSpec:
     suite: str
@@ -38,11 +47,7 @@ class EnvSpec:
         return dataclasses.replace(spec, **fields)
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["obs"]["crop_low"] = list(self.obs.crop_low)
-        d["obs"]["crop_high"] = list(self.obs.crop_high)
-        d["obs"]["images"] = list(self.obs.images)
-        return d
+        return {**asdict(self), "obs": obs_to_dict(self.obs)}
 
     @classmethod
     def from_dict(cls: type[S], d: dict[str, Any], **fields: Any) -> S:

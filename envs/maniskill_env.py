@@ -419,10 +419,18 @@ class ManiSkillEnv(PointCloudEnv):
         }
         if cloud.rgb is not None:
             obs["point_rgb"] = cloud.rgb
-        for name in self.obs_config.images:  # the cloud camera's colours are its image, row by row: no extra render
-            obs[f"images/{name}"] = (render_camera_rgb(self._sim)[0] if name == RENDER_CAMERA else
-                                     pc["rgb"][0].cpu().numpy().reshape(self.obs_config.height, self.obs_config.width, 3))
+        for name in self.obs_config.images:
+            obs[f"images/{name}"] = render_camera_rgb(self._sim)[0] if name == RENDER_CAMERA else self._cloud_camera_image(pc)
         return obs
+
+    def _cloud_camera_image(self, pc: dict[str, Any]) -> np.ndarray:
+        """(H, W, 3) uint8 of the cloud's camera. With it the only camera, the cloud's colours are its image row by row
+        (no extra render); a robot with cameras of its own (panda_wristcam) adds theirs to the cloud, so then the
+        sensor is read by name."""
+        h, w = self.obs_config.height, self.obs_config.width
+        if pc["rgb"].shape[1] == h * w:
+            return pc["rgb"][0].cpu().numpy().reshape(h, w, 3)
+        return self._sim.unwrapped.get_sensor_images()["base_camera"]["rgb"][0].cpu().numpy()
 
     def point_groups(self) -> dict[str, int]:
         """Points of the last cloud on the robot, on the task's objects, and elsewhere (by segmentation)."""

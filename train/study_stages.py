@@ -50,10 +50,14 @@ def read_json(path: Path) -> dict[str, Any]:
 
 
 def recorded_settings(stage: Stage, rec: dict[str, Any]) -> dict[str, Any]:
-    """A record's settings; records of the first version kept the argv only (migrated by parsing it)."""
-    if "settings" in rec:
+    """A record's settings as today's program would write them: an option added since the record was written takes its
+    default (what the run did without it, e.g. collect's --images), so a study continues after an upgrade, while a
+    recorded value is kept, so a changed default still counts as other settings. Records of the first version kept
+    the argv only."""
+    if "argv" not in rec:
         return rec["settings"]
-    return stage_settings(stage.kind, parse_argv(stage.kind, rec["argv"], f"the record of stage {stage.label}"))
+    today = stage_settings(stage.kind, parse_argv(stage.kind, rec["argv"], f"the record of stage {stage.label}"))
+    return {**today, **rec.get("settings", {})}
 
 
 def outputs_valid(stage: Stage, out: Path) -> bool:

@@ -220,3 +220,18 @@ def test_images_are_added_to_a_stored_file_and_an_unknown_camera_is_named(source
     r = run_cli("recloud", src, "--out", tmp_path / "bad.h5", "--images", "corner9")
     assert r.returncode != 0 and "camera 'corner9' is not in this model; cameras: " in r.stderr, r.stderr
     assert sha256(src) == digest and not (tmp_path / "bad.h5").exists()
+
+
+def test_an_older_recloud_output_is_recognised_not_refused(source, recloud64, tmp_path):
+    """A recloud written before an observation field existed (here: its config lacks remove_outliers) is compared with
+    that field's default, so the same command says there is nothing to do instead of "other settings"."""
+    src, _, _ = source
+    made, _ = recloud64
+    older = tmp_path / "older.h5"
+    older.write_bytes(made.read_bytes())
+    with h5py.File(older, "r+") as f:
+        config = json.loads(f["data"].attrs["config"])
+        del config["obs"]["remove_outliers"]
+        f["data"].attrs["config"] = json.dumps(config)
+    r = run_cli("recloud", src, "--out", older, "--num-points", "64")
+    assert r.returncode == 0 and "nothing to do" in r.stdout, r.stdout + r.stderr

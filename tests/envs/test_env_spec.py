@@ -19,6 +19,11 @@ def test_a_collection_config_is_the_env_spec_plus_a_seed():
     stored = cfg.to_dict()
     assert set(stored) == {"suite", "task", "obs", "max_steps", "env_options", "seed"}  # the file's flat form
     assert stored["obs"]["crop_low"] == list(cfg.obs.crop_low)  # JSON-able
+    assert list(stored) == ["suite", "task", "obs", "max_steps", "seed", "env_options"]  # as files have always had it
+    assert "images" not in stored["obs"]  # a file without images says what files said before --images existed
+    with_images = dataclasses.replace(cfg, obs=dataclasses.replace(cfg.obs, images=("corner", "topview")))
+    assert with_images.to_dict()["obs"]["images"] == ["corner", "topview"]
+    assert CollectConfig.from_dict(with_images.to_dict()) == with_images
     assert CollectConfig.from_dict(stored) == cfg
     spec = EnvSpec.from_config(stored, "a dataset")  # what a rollout of a checkpoint trained on it reads
     assert spec == EnvSpec(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(EnvSpec)})

@@ -144,6 +144,14 @@ def test_done_means_same_settings_same_inputs_and_valid_outputs(tmp_path):
     edited = tmp_path / "edited.toml"
     edited.write_text(SMOKE.read_text().replace("steps = 12", "steps = 24"))
     assert state_on_disk(train(edited), tmp_path) == ("changed", f"done before with other settings (done/{train(SMOKE).id}.json)")
+    rec = read_json(record_path(train(SMOKE).id, tmp_path))
+    older = {**rec, "argv": list(train(SMOKE).argv), "settings": {k: v for k, v in rec["settings"].items() if k != "bf16"}}
+    write_json_atomic(record_path(train(SMOKE).id, tmp_path), older)  # recorded before --bf16 existed: its default, done
+    assert state_on_disk(train(SMOKE), tmp_path)[0] == "done"
+    older["settings"]["stretch"] = 16  # a recorded value is kept: run with another (an older default), not the same
+    write_json_atomic(record_path(train(SMOKE).id, tmp_path), older)
+    assert state_on_disk(train(SMOKE), tmp_path)[0] == "changed"
+    write_json_atomic(record_path(train(SMOKE).id, tmp_path), rec)
     write_json_atomic(record_path(train(SMOKE).needs[0], tmp_path), {"finished": "t1"})  # its data collected again since
     assert state_on_disk(train(SMOKE), tmp_path)[0] == "changed"
     record_path(train(SMOKE).id, tmp_path).unlink()  # killed mid-training, then the file was edited: never resumed into it
