@@ -2,8 +2,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-# Ray starts its workers at nice 15 (for a responsive head node); beside the other pytest-xdist worker's tests the
-# study tests' stages would then get almost no CPU. Tests only: a user's study keeps Ray's default.
+# Ray starts its workers at nice 15 (for a responsive head node); beside anything else running (another test run, a
+# study at nice 19 counts too) the study tests' stages would then get little CPU. Tests only: a user's study keeps
+# Ray's default.
 os.environ.setdefault("RAY_worker_niceness", "0")
 
 import signal
