@@ -28,11 +28,11 @@ rm -rf "$WORK" && mkdir -p "$WORK/kit" "$WORK/site" "$WORK/json" "$WORK/logs"
 if [ $REHEARSAL = 1 ]; then
   DEV=cpu; BACKEND=physx_cpu; SCENES=1; FPS_BATCH="1 4"; FPS_POINTS=4096; STEPS=5; EPISODES=2; ENVS=1
   PRESETS="tiny"; LAT_BATCH="1 2"; CALLS=5; TRAIN_BATCH=8; TRAIN_STRETCH=4; TRAIN_STEPS=2
-  RUN_STEPS=20
+  RUN_STEPS=20; REPLAY_ENVS="1"
 else
   DEV=cuda; BACKEND=physx_cuda; SCENES=256; FPS_BATCH="1 16 256"; FPS_POINTS=16384; STEPS=100; EPISODES=64; ENVS=64
   PRESETS="paper small"; LAT_BATCH="1 8 64 256"; CALLS=50; TRAIN_BATCH=128; TRAIN_STRETCH=16; TRAIN_STEPS=20
-  RUN_STEPS=200
+  RUN_STEPS=200; REPLAY_ENVS="1 64 256"
 fi
 
 # skip NAME WHY: a section that is not run, recorded as such
@@ -104,7 +104,7 @@ write()  # the versions, also where an import below fails
 import mani_skill, sapien
 info.update(sapien=sapien.__version__, mani_skill=mani_skill.__version__)
 write()
-paths = ["envs.maniskill_batched", "envs.maniskill_wrapper", "stamp_ms.pointcloud.batched_sampling", "stamp_ms.models",
+paths = ["envs.maniskill_batched", "envs.maniskill_wrapper", "envs.maniskill_state_replay", "bench.maniskill_replay", "stamp_ms.pointcloud.batched_sampling", "stamp_ms.models",
          "stamp_ms.checkpoint", "train.eval", "train.run", "bench.latency", "bench.maniskill", "bench.fps", "bench.train_throughput"]
 for m in paths:
     importlib.import_module(m)
@@ -148,6 +148,16 @@ IN_PROCESS=(--in-process-backend $BACKEND)
 [ $GPU_SIM = 1 ] || { IN_PROCESS=(); echo "== maniskill: worker rows only, $NO_PHYSX"; }
 section maniskill 120 "$PY" bench/maniskill.py --device $DEV --envs 1 --steps $STEPS --gpu-envs $SCENES "${IN_PROCESS[@]}" \
   --json "$WORK/json/maniskill.json"
+# batched replay of the kit dataset's stored states (convert.py --from maniskill, recloud.py): episodes/s for E scenes at a
+# time, and the replayed clouds against the file's (made on the CPU); then one scene on the CPU, the same code as here
+if [ $GPU_SIM = 1 ]; then
+  section replay_gpu 90 "$PY" bench/maniskill_replay.py --data "$DATA/pick.h5" --device $DEV --replay-envs $REPLAY_ENVS \
+    --episodes 2 --json "$WORK/json/replay_gpu.json"
+else
+  skip replay_gpu "$NO_PHYSX"
+fi
+section replay_cpu 60 "$PY" bench/maniskill_replay.py --data "$DATA/pick.h5" --device cpu --replay-envs 1 --episodes 2 \
+  --json "$WORK/json/replay_cpu.json"
 # training throughput of the three policies, fp32 and bf16
 for preset in $PRESETS; do
   section "train_${preset}" 45 "$PY" bench/train_throughput.py --device $DEV --preset "$preset" --batch-size $TRAIN_BATCH \

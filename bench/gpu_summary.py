@@ -41,6 +41,11 @@ def _episode_agreement(j: dict) -> str | None:
     return f"{success}/{len(common)} same success, {length}/{len(common)} same length, largest return gap {gap:.3g}"
 
 
+def _last_row(j: dict, name: str) -> dict:
+    rows = j.get(name, {}).get("rows", [])
+    return rows[-1] if rows else {}
+
+
 def _latency(j: dict, preset: str, batch: int, key: str) -> float | None:
     return _row(j.get("latency", {}).get("ratios", []), preset=preset, batch=batch).get(key)
 
@@ -58,6 +63,10 @@ TARGETS: list[Target] = [
      lambda j: (lambda a: f"{a['identical_to_open3d']}/{a['clouds']}" if a else None)(j.get("fps", {}).get("open3d_agreement")),
      lambda v: v.split("/")[0] == v.split("/")[1]),
     ("CPU vs GPU simulation, same seeds (the tiny STAMP trained there)", "reported", _episode_agreement, lambda v: True),
+    ("batched replay of stored states, most scenes: episodes/s (one CPU scene: replay_cpu)", "reported",
+     lambda j: _last_row(j, "replay_gpu").get("episodes_per_s"), lambda v: True),
+    ("GPU-replayed clouds: share of points within 1 cm of the file's (CPU) clouds", ">= 0.99",
+     lambda j: _last_row(j, "replay_gpu").get("mean_share_within_1cm"), lambda v: v >= 0.99),
 ]
 
 
@@ -104,6 +113,13 @@ def render(work: Path, j: dict[str, Any], sections: list[list[str]]) -> str:
         preset, precision = name.split("_")[1], name.split("_")[2] if name.count("_") > 1 else "fp32"
         lines.append(f"| {preset} | {precision} | {fmt(sps.get('stamp'))} | {fmt(sps.get('flowpolicy'))} | {fmt(sps.get('dp3'))} | "
                      f"{fmt(t.get('stamp_over_flowpolicy'))} |")
+    lines += ["", "## Replay of stored states (bench/maniskill_replay.py)", "",
+              "| backend | episodes | episodes/s | steps/s | clouds bit-equal to the file's | share within 1 cm | max agent_pos diff |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name in ("replay_gpu", "replay_cpu"):
+        for r in j.get(name, {}).get("rows", []):
+            lines.append(f"| {r['backend']} | {r['episodes']} | {fmt(r['episodes_per_s'])} | {fmt(r['steps_per_s'])} | "
+                         f"{r['clouds_bit_equal']}/{r['clouds_compared']} | {r['mean_share_within_1cm']:.4f} | {r['max_agent_pos_diff']:.2g} |")
     for name in ("eval_gpu", "eval_cpu"):
         e = j.get(name)
         if e:

@@ -11,8 +11,9 @@ Converted demos have no simulator states (they cannot be replayed) and zero rewa
 
 --from maniskill: a trajectory as ManiSkill's RecordEpisode writes it, TRAJ.h5 (traj_K/actions, T+1
 traj_K/env_states) with TRAJ.json beside it. Each episode is reset to its seed, set to each stored env
-state and rendered by our adapter (observation options as datagen/collect.py's); actions and states are
-the trajectory's, so the demos replay (datagen/inspect_dataset.py --replay K).
+state and observed as our adapter does (observation options as datagen/collect.py's); actions and states
+are the trajectory's, so the demos replay (datagen/inspect_dataset.py --replay K). On a GPU,
+--device cuda --replay-envs 256 observes 256 episodes at a time in one ManiSkill env (physx_cuda).
 
 --to maniskill: one of our ManiSkill datasets as OUT.h5 + OUT.json in that layout (env states: our states
 plus final_state; each step's success, terminated and truncated from stepping ManiSkill from the stored
@@ -33,7 +34,7 @@ from typing import Iterator
 
 import numpy as np
 
-from datagen.obs_options import add_observation_arguments, obs_config_from_args
+from datagen.obs_options import add_observation_arguments, add_replay_arguments, obs_config_from_args
 from stamp_ms.cli import DefaultsHelpFormatter, fraction, input_path, output_path, positive_int, run_main
 from stamp_ms.data.hdf5_format import Episode, say_if_none_held_out, write_dataset
 from stamp_ms.errors import DatasetError, StampError
@@ -113,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", help="task name (dp3-zarr: default from the input's file name; maniskill: default the .json's env_id)")
     p.add_argument("--fps", type=positive_int, help="--to lerobot: frames per second (default: the suite's control rate)")
     p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
+    add_replay_arguments(p.add_argument_group("replay of stored states (--from maniskill)"))
     add_observation_arguments(p.add_argument_group("observation (--from maniskill; defaults as datagen/collect.py --suite maniskill)"))
     return p
 
@@ -156,7 +158,8 @@ def main() -> int:
         maniskill_trajectory.export_maniskill(args.input, args.out)
     else:
         maniskill_trajectory.import_maniskill(args.input, args.out, args.task,
-                                              lambda task: obs_config_from_args("maniskill", args, task), args.valid_fraction)
+                                              lambda task: obs_config_from_args("maniskill", args, task), args.valid_fraction,
+                                              args.replay_envs, args.device)
         say_if_none_held_out(args.out, args.valid_fraction)
     return 0
 

@@ -1,8 +1,9 @@
 """ManiSkill's trajectory format (RecordEpisode's TRAJ.h5 + TRAJ.json), both ways.
 
-Import: each episode is reset to its seed, set to each stored env state and rendered by our
-adapter, so its actions and states are the trajectory's and the demos replay exactly; the robot is
-the one the trajectory was recorded with. Export: our states plus `final_state` as ManiSkill's
+Import: each episode is reset to its seed, set to each stored env state and observed as our adapter
+observes (`envs/maniskill_state_replay.py`: E episodes at a time in one env on a GPU, one on the CPU), so
+its actions and states are the trajectory's and the demos replay exactly; the robot is the one the
+trajectory was recorded with. Export: our states plus `final_state` as ManiSkill's
 T+1 env states, with each step's success / terminated / truncated from stepping ManiSkill from the
 stored state, for `python -m mani_skill.trajectory.replay_trajectory --use-env-states`.
 """
@@ -10,6 +11,7 @@ stored state, for `python -m mani_skill.trajectory.replay_trajectory --use-env-s
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator
 
@@ -17,7 +19,8 @@ import h5py
 import numpy as np
 
 from datagen.collection import CollectConfig
-from envs import ObsConfig, PointCloudEnv, suite_class
+from envs import ObsConfig, suite_class
+from envs.state_replay import StoredDemo
 from stamp_ms.atomic_files import atomic_path, write_json_atomic
 from stamp_ms.data.hdf5_format import (
     Episode,
@@ -35,6 +38,8 @@ from stamp_ms.provenance import package_versions, provenance
 
 if TYPE_CHECKING:
     import gymnasium as gym  # imported where ManiSkill is used
+
+    from envs.maniskill_state_replay import ManiSkillStateReplay
 
 # env_kwargs that leave the task and its physics as ManiSkill's defaults (what the adapter builds):
 # observations, rendering, rewards and the settings the adapter takes itself. Others are refused on import.
@@ -101,54 +106,64 @@ def _flat_states(traj: h5py.Group, layout: list[tuple[str, int]], task: str) -> 
     return np.concatenate([blocks[name][()] for name, _ in layout], axis=1).astype(np.float64)
 
 
-def maniskill_episodes(env: PointCloudEnv, trajs: list[tuple[h5py.Group, dict[str, Any]]], expert: str) -> Iterator[Episode]:
-    """Each trajectory's stored actions and states, with our observation of every state."""
-    for traj, episode in trajs:
-        actions = traj["actions"][()].astype(np.float32)
-        states = _flat_states(traj, env.state_layout, env.task)
-        T = len(actions)
-        if T == 0 or len(states) != T + 1:
-            raise DatasetError(f"{traj.file.filename} {traj.name} has {T} actions and {len(states)} env states; "
-                               "ManiSkill stores one state more than actions (the last is the state after the last action)")
-        seed = _episode_seed(episode)
-        env.reset(seed)
-        frames: dict[str, list[np.ndarray]] = {}
-        padded = []
-        for state in states[:-1]:
-            obs = env.observe_state(state)
-            padded.append(int(obs.pop("num_padded")))
-            for k, v in obs.items():
-                frames.setdefault(k, []).append(v)
+@dataclass(frozen=True)
+class _StoredTrajectory:
+    source: h5py.Group
+    episode_id: int
+    seed: int
+    actions: np.ndarray  # (T, A)
+    states: np.ndarray  # (T + 1, D): ManiSkill's, the last after the last action
+
+
+def _read_trajectory(traj: h5py.Group, episode: dict[str, Any], layout: list[tuple[str, int]], task: str) -> _StoredTrajectory:
+    actions = traj["actions"][()].astype(np.float32)
+    states = _flat_states(traj, layout, task)
+    if len(actions) == 0 or len(states) != len(actions) + 1:
+        raise DatasetError(f"{traj.file.filename} {traj.name} has {len(actions)} actions and {len(states)} env states; "
+                           "ManiSkill stores one state more than actions (the last is the state after the last action)")
+    return _StoredTrajectory(traj, int(episode["episode_id"]), _episode_seed(episode), actions, states)
+
+
+def maniskill_episodes(replay: ManiSkillStateReplay, trajs: list[tuple[h5py.Group, dict[str, Any]]], expert: str) -> Iterator[Episode]:
+    """Each trajectory's stored actions and states, with our observation of every state; every trajectory is read and
+    checked before the first is rendered."""
+    stored = [_read_trajectory(traj, episode, replay.state_layout, replay.spec.task) for traj, episode in trajs]
+    demos = [StoredDemo({"episode_seed": s.seed, "reset_kwargs": {"seed": s.seed}}, s.states[:-1]) for s in stored]
+    camera, env_args = replay.camera_pose().to_dict(), replay.env_args()
+    for s, demo, obs in zip(stored, demos, replay.observe(demos)):
+        T, traj = len(s.actions), s.source
+        padded = obs.pop("num_padded")
         success = traj["success"][()].astype(bool) if "success" in traj else np.zeros(T, dtype=bool)
         dones = np.zeros(T, dtype=np.uint8)
         dones[-1] = 1
         yield Episode(
-            actions=actions,
+            actions=s.actions,
             rewards=traj["rewards"][()] if "rewards" in traj else np.zeros(T, dtype=np.float32),
             dones=dones,
-            obs={k: np.stack(v) for k, v in frames.items()},
-            states=states[:-1],
-            final_state=states[-1],
+            obs=obs,
+            states=s.states[:-1],
+            final_state=s.states[-1],
             attrs={
-                "seed": seed,
-                "episode_record": env.episode_record(),
+                "seed": s.seed,
+                "episode_record": demo.record,
                 "success": bool(success.any()),
                 "success_step": int(np.argmax(success)) if success.any() else -1,
                 "final_success": bool(success[-1]),
                 "expert": expert,
-                "camera": env.camera_pose().to_dict(),
-                "env_args": env.env_args(),
+                "camera": camera,
+                "env_args": env_args,
                 "padded_frames": int(np.count_nonzero(padded)),
-                "max_padded_points": max(padded),
+                "max_padded_points": int(padded.max()),
                 "source": str(traj.file.filename),
-                "source_episode": int(episode["episode_id"]),
+                "source_episode": s.episode_id,
             },
         )
 
 
 def import_maniskill(src: Path, out: Path, task: str | None, obs_for_task: Callable[[str], ObsConfig],
-                     valid_fraction: float = 0.1) -> int:
-    """Our dataset at `out` from the trajectory `src` (+ its .json); `obs_for_task` makes the observation config."""
+                     valid_fraction: float = 0.1, replay_envs: int = 1, device: str = "cpu") -> int:
+    """Our dataset at `out` from the trajectory `src` (+ its .json); `obs_for_task` makes the observation config.
+    The stored states are observed `replay_envs` scenes at a time on `device` (several need a CUDA device)."""
     meta = read_maniskill_json(src)
     env_info = meta.get("env_info") or {}
     if not (task or env_info.get("env_id")):
@@ -171,27 +186,32 @@ def import_maniskill(src: Path, out: Path, task: str | None, obs_for_task: Calla
         trajs = [(_trajectory(f, ep), ep) for ep in meta["episodes"]]
         longest = max(len(traj["actions"]) for traj, _ in trajs)
         cls = suite_class("maniskill")  # loads ManiSkill: after the checks above, which need only the files
+        from envs.maniskill_state_replay import ManiSkillStateReplay  # loaded with the suite
+
+        ManiSkillStateReplay.check(replay_envs, device)
         task = cls.canonical_task(task or env_info["env_id"])
         options = {"control_mode": modes[0], "sim_backend": env_kwargs.get("sim_backend", "physx_cpu"),
                    "robot_uids": env_kwargs.get("robot_uids") or cls.task_robot(task)}
         cfg = CollectConfig(suite="maniskill", task=task, obs=obs_for_task(task),
                             max_steps=max(cls.default_max_steps(task), longest), env_options=cls.check_env_options(options))
         expert = f"maniskill-trajectory ({meta.get('source_type', 'unknown source')})"
-        with cfg.make() as env:
+        with ManiSkillStateReplay(cfg, replay_envs, device) as replay:
             n = write_dataset(
                 out,
-                maniskill_episodes(env, trajs, expert),
+                maniskill_episodes(replay, trajs, expert),
                 suite=cfg.suite,
                 task=task,
-                env_args=env.env_args(),
-                config={**cfg.to_dict(), "source": {"format": "maniskill", "path": str(src.resolve())}},
-                extra={"camera": env.camera_pose().to_dict(),
+                env_args=replay.env_args(),
+                config={**cfg.to_dict(), "source": {"format": "maniskill", "path": str(src.resolve()),
+                                                    "replayed_with": replay.description}},
+                extra={"camera": replay.camera_pose().to_dict(),
                        "crop_box": {"low": list(cfg.obs.crop_low), "high": list(cfg.obs.crop_high)},
                        "num_points": cfg.obs.num_points, "package_versions": package_versions(), **provenance()},
                 valid_fraction=valid_fraction,
             )
+            description = replay.description
         unsolved = sum(not traj["success"][()].any() for traj, _ in trajs if "success" in traj)
-    print(f"converted {n} episodes of {task} ({unsolved} without success) from {src} into {out}")
+    print(f"converted {n} episodes of {task} ({unsolved} without success) from {src} into {out} (observed on {description})")
     return n
 
 

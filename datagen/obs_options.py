@@ -1,4 +1,5 @@
-"""The observation options that datagen/collect.py and datagen/convert.py share (camera, crop, points, ...)."""
+"""The observation options that datagen/collect.py, convert.py and recloud.py share (camera, crop, points, ...), and
+the replay options of the two that observe stored states."""
 
 from __future__ import annotations
 
@@ -27,6 +28,28 @@ def add_observation_arguments(g: argparse._ActionsContainer) -> None:
                         "policies; 'none' stores none (default: none, or the input file's when reclouding)")
     g.add_argument("--remove-outliers", action="store_true",
                    help="drop stray points with Open3D's statistical outlier removal (20 neighbours, 2 std) before sampling")
+
+
+def add_replay_arguments(g: argparse._ActionsContainer) -> None:
+    """--replay-envs, --device: how many stored episodes are observed at once, and where."""
+    g.add_argument("--replay-envs", type=positive_int, default=1,
+                   help="episodes observed at once, each in its own scene of one ManiSkill env; more than 1 needs "
+                        "--device cuda (ManiSkill's GPU simulation). Other suites observe one at a time")
+    g.add_argument("--device", type=replay_device, default="cpu",
+                   help="cpu, or cuda[:K] for ManiSkill's GPU simulation and rendering")
+
+
+def replay_device(text: str) -> str:
+    """`cpu` or `cuda[:K]`, a CUDA device only where one exists."""
+    if text != "cpu" and not (text == "cuda" or (text.startswith("cuda:") and text[5:].isdigit())):
+        raise argparse.ArgumentTypeError(f"expected cpu or cuda[:K], got {text!r}")
+    if text != "cpu":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise argparse.ArgumentTypeError(f"{text}: this machine has no CUDA device (torch.cuda.is_available() is "
+                                             "False); use --device cpu --replay-envs 1")
+    return text
 
 
 def camera_list(text: str) -> tuple[str, ...]:

@@ -29,9 +29,10 @@ from tqdm import tqdm
 
 from datagen.collect import check_output_path
 from datagen.collection import CollectConfig
-from datagen.obs_options import add_observation_arguments, obs_config_from_args
-from envs import ObsConfig, PointCloudEnv, suite_class
+from datagen.obs_options import add_observation_arguments, add_replay_arguments, obs_config_from_args
+from envs import ObsConfig, suite_class
 from envs.env_spec import obs_to_dict
+from envs.state_replay import StoredDemo, make_state_replay, replay_class
 from stamp_ms.atomic_files import is_disk_full
 from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_file, run_main
 from stamp_ms.config_diff import config_differences
@@ -117,16 +118,22 @@ def read_source(path: Path) -> Source:
     return Source(path, sha256_of(path), cfg, attrs, demos, steps, adapter.reobserve_atol)
 
 
-def recloud_settings(src: Source, obs: ObsConfig) -> dict[str, Any]:
-    """What decides the output: the source's bytes and the new observation config; checked on resume."""
-    return {"recloud_of": src.sha256, "obs": obs_to_dict(obs)}
+def recloud_settings(src: Source, obs: ObsConfig, device: str = "cpu") -> dict[str, Any]:
+    """What decides the output: the source's bytes, the new observation config and whether the GPU renders (its clouds
+    equal the CPU's only up to float32 ties, so one output is not made of both); checked on resume."""
+    return {"recloud_of": src.sha256, "obs": obs_to_dict(obs), "device": device_kind(device)}
+
+
+def device_kind(device: str) -> str:
+    """cpu or cuda: what a resumed recloud must render on (which CUDA device does not matter)."""
+    return device.split(":")[0]
 
 
 def migrated_settings(settings: dict[str, Any]) -> dict[str, Any]:
     """Stored recloud settings as today's code writes them (an observation field added since takes its default), so
     an older output or parts folder is compared field by field."""
     try:
-        return {**settings, "obs": obs_to_dict(ObsConfig(**settings["obs"]))}
+        return {"device": "cpu", **settings, "obs": obs_to_dict(ObsConfig(**settings["obs"]))}  # earlier ones rendered on the CPU
     except (KeyError, TypeError, ValueError):
         return settings
 
@@ -171,32 +178,37 @@ def _mismatch(path: Path, demo: str, key: str, t: int, new: np.ndarray, old: np.
     )
 
 
-def recloud_demo(env: PointCloudEnv, src: Source, index: int, parts: RecloudParts) -> tuple[int, int]:
-    """Render demo `index` of the source from its states into its part file; returns (steps, padded frames)."""
+def stored_demo(src: Source, index: int) -> StoredDemo:
+    """Demo `index` of the source as the replay takes it: its episode record and states."""
+    with open_dataset(src.path) as f:
+        g = demo_group(f, src.demos[index])
+        return StoredDemo(demo_attrs(g)["episode_record"], read_array(g, "states"))
+
+
+def write_reclouded_demo(src: Source, index: int, obs: dict[str, np.ndarray], camera: dict[str, Any],
+                         parts: RecloudParts) -> tuple[int, int]:
+    """Demo `index` of the source with its new observations `obs` (T, ...) into its part file, once the state part of
+    them equals the stored; returns (steps, padded frames)."""
     name = src.demos[index]
     with open_dataset(src.path) as f:
         g = demo_group(f, name)
-        states = read_array(g, "states")
-        stored = {k: read_array(g, f"obs/{k}") for k in CHECKED_OBS_KEYS if k in obs_keys(g)}
-        record = demo_attrs(g)["episode_record"]
-        env.reset_to(record, states[0])
-        frames: dict[str, list[np.ndarray]] = {}
-        padded = []
-        for t, state in enumerate(states):
-            obs = env.observe_state(state)
-            for k, old in stored.items():
-                if not (np.array_equal(obs[k], old[t]) or (src.atol and np.allclose(obs[k], old[t], rtol=0, atol=src.atol))):
-                    raise _mismatch(src.path, name, k, t, obs[k], old[t])
-            for k, v in obs.items():
-                if rendered(k):
-                    frames.setdefault(k, []).append(v)
-            padded.append(int(obs["num_padded"]))
-        p = np.asarray(padded)
-        write_demo_copy(parts.demo_path(index), g, {k: np.stack(v) for k, v in frames.items()},
-                        {"camera": env.camera_pose().to_dict(), "padded_frames": int((p > 0).sum()),
-                         "max_padded_points": int(p.max())},
+        for key in CHECKED_OBS_KEYS:
+            if key in obs_keys(g):
+                _check_restored(src, name, key, obs[key], read_array(g, f"obs/{key}"))
+        p = np.asarray(obs["num_padded"])
+        write_demo_copy(parts.demo_path(index), g, {k: v for k, v in obs.items() if rendered(k)},
+                        {"camera": camera, "padded_frames": int((p > 0).sum()), "max_padded_points": int(p.max())},
                         drop=[k for k in obs_keys(g) if rendered(k)])  # stored rgb or images not asked for: dropped
-    return len(states), int((p > 0).sum())
+    return len(p), int((p > 0).sum())
+
+
+def _check_restored(src: Source, demo: str, key: str, new: np.ndarray, old: np.ndarray) -> None:
+    """Refuses the demo at the first step whose restored obs/`key` is not the stored one (within the suite's atol)."""
+    for t, (a, b) in enumerate(zip(new, old)):
+        if a.shape != b.shape or not (np.array_equal(a, b) or (src.atol and np.allclose(a, b, rtol=0, atol=src.atol))):
+            raise _mismatch(src.path, demo, key, t, a, b)
+    if len(new) != len(old):
+        raise _mismatch(src.path, demo, key, min(len(new), len(old)), new, old)
 
 
 # ---- the whole run ----------------------------------------------------------
@@ -223,7 +235,8 @@ def existing_output(out: Path, settings: dict[str, Any], src: Source) -> bool:
     if not made:
         raise DatasetError(f"{out} already exists and is not a recloud of {src.path}; it was left untouched. "
                            "Choose another --out, or delete the file.")
-    old = migrated_settings({"recloud_of": made.get("source_sha256"), "obs": a.get("config", {}).get("obs")})
+    old = migrated_settings({"recloud_of": made.get("source_sha256"), "obs": a.get("config", {}).get("obs"),
+                             **({"device": made["device"]} if "device" in made else {})})
     diffs = config_differences(old, settings)
     if diffs:
         raise DatasetError(
@@ -234,14 +247,17 @@ def existing_output(out: Path, settings: dict[str, Any], src: Source) -> bool:
     return True
 
 
-def recloud(src: Source, obs: ObsConfig, out: Path, *, command: str = "",
+def recloud(src: Source, obs: ObsConfig, out: Path, *, command: str = "", replay_envs: int = 1, device: str = "cpu",
             progress: Callable[[int, int], None] | None = None) -> RecloudSummary:
-    """Write `out`: the source with new clouds. Resumes the demos a killed run finished; one writer per output."""
+    """Write `out`: the source with new clouds, its states observed `replay_envs` demos at a time on `device` (several
+    only where the suite has a batched replay: ManiSkill on a GPU). Resumes the demos a killed run finished; one
+    writer per output."""
     if out.resolve() == src.path.resolve():
         raise StampError(f"--out {out} is the input file; the input is never modified. Choose another --out.")
+    replay_class(src.cfg.suite).check(replay_envs, device)  # before the parts folder exists
     with exclusive_output(out, "a recloud"):
         try:
-            return _recloud(src, obs, out, command, progress)
+            return _recloud(src, obs, out, command, replay_envs, device, progress)
         except OSError as e:
             if not is_disk_full(e):
                 raise
@@ -249,9 +265,9 @@ def recloud(src: Source, obs: ObsConfig, out: Path, *, command: str = "",
                              f"{out} is untouched; free space and run the same command again to resume.") from e
 
 
-def _recloud(src: Source, obs: ObsConfig, out: Path, command: str,
+def _recloud(src: Source, obs: ObsConfig, out: Path, command: str, replay_envs: int, device: str,
              progress: Callable[[int, int], None] | None) -> RecloudSummary:
-    settings = recloud_settings(src, obs)
+    settings = recloud_settings(src, obs, device)
     parts = RecloudParts(out)
     if existing_output(out, settings, src) and not parts.exists():
         return RecloudSummary(str(out), len(src.demos), 0, 0, 0.0, 0, assembled=False)
@@ -263,24 +279,21 @@ def _recloud(src: Source, obs: ObsConfig, out: Path, command: str,
     if progress:
         progress(len(done), len(src.demos))
     if todo:
-        env = dataclasses.replace(src.cfg, obs=obs).make()
-        try:
-            for i in todo:
-                n, p = recloud_demo(env, src, i, parts)
+        with make_state_replay(dataclasses.replace(src.cfg, obs=obs), replay_envs, device) as replay:
+            for i, new in zip(todo, replay.observe([stored_demo(src, i) for i in todo])):
+                n, p = write_reclouded_demo(src, i, new, replay.camera_pose().to_dict(), parts)
                 steps += n
                 padded += p
                 done.add(i)
                 if progress:
                     progress(len(done), len(src.demos))
-        finally:
-            env.close()
     seconds = time.perf_counter() - t0
-    _assemble(src, obs, out, parts, command)
+    _assemble(src, obs, out, parts, command, settings["device"])
     parts.remove()
     return RecloudSummary(str(out), len(src.demos), len(todo), steps, seconds, padded, assembled=True)
 
 
-def _assemble(src: Source, obs: ObsConfig, out: Path, parts: RecloudParts, command: str) -> None:
+def _assemble(src: Source, obs: ObsConfig, out: Path, parts: RecloudParts, command: str, device: str) -> None:
     """Write `out` from the parts: the source's demos with their new clouds, its own split, its settings with the new
     observation options, and where it came from."""
     with open_dataset(src.path) as f:
@@ -294,6 +307,7 @@ def _assemble(src: Source, obs: ObsConfig, out: Path, parts: RecloudParts, comma
         "source_created": a.get("created", ""),
         "source_obs": a["config"].get("obs"),
         "source_package_versions": a.get("package_versions", {}),
+        "device": device,
     }
     carried = {k: v for k, v in a.items() if k not in {"total", "env_args", "stamp_ms_format", "suite", "task", "config",
                                                         "camera", "crop_box", "num_points", "package_versions",
@@ -330,6 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=input_file, metavar="IN.h5", help="a dataset made by datagen/collect.py (read only)")
     p.add_argument("--out", type=output_file, required=True, help="the new .h5 file")
     add_observation_arguments(p.add_argument_group("observation (defaults: the input file's own)"))
+    add_replay_arguments(p.add_argument_group("replay of stored states"))
     return p
 
 
@@ -347,7 +362,8 @@ def main() -> int:
         bars[0].refresh()
 
     try:
-        s = recloud(src, obs, args.out, command=shlex.join([sys.executable, *sys.argv]), progress=progress)
+        s = recloud(src, obs, args.out, command=shlex.join([sys.executable, *sys.argv]), replay_envs=args.replay_envs,
+                    device=args.device, progress=progress)
     except KeyboardInterrupt:
         print(f"\ninterrupted: finished demos are kept in {RecloudParts(args.out).root}; run the same command again "
               "to resume.", file=sys.stderr)

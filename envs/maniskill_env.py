@@ -115,6 +115,43 @@ def render_camera_rgb(sim: Any, env_ids: Sequence[int] | None = None) -> np.ndar
     return rgb.cpu().numpy().astype(np.uint8)
 
 
+def camera_images(sim: Any, camera: str, pointcloud: dict[str, torch.Tensor], obs: ObsConfig) -> np.ndarray:
+    """(E, H, W, 3) uint8 of `camera` in every scene: the render camera, or the cloud's camera. With it the only camera,
+    the cloud's colours are its image row by row (no extra render); a robot with cameras of its own (panda_wristcam)
+    adds theirs to the cloud, so then the sensor is read by name."""
+    if camera == RENDER_CAMERA:
+        return render_camera_rgb(sim)
+    rgb = pointcloud["rgb"]
+    if rgb.shape[1] == obs.height * obs.width:
+        return rgb.reshape(-1, obs.height, obs.width, 3).cpu().numpy()
+    return sim.get_sensor_images()["base_camera"]["rgb"].cpu().numpy()
+
+
+def sensor_camera_pose(sim: Any, obs: ObsConfig) -> CameraPose:
+    """Where the cloud's camera (ManiSkill's `base_camera` sensor, posed as `obs.camera` says) looks from."""
+    cam = sim._sensors["base_camera"]
+    m = cam.camera.get_model_matrix()[0].cpu().numpy()  # cam2world, OpenGL axes (looks along -z, +y up) as MuJoCo's
+    return CameraPose(name=obs.camera, width=obs.width, height=obs.height, fovy_deg=float(np.degrees(cam.config.fov)),
+                      position=tuple(float(v) for v in m[:3, 3]), rotation=tuple(tuple(float(v) for v in row) for row in m[:3, :3]))
+
+
+def dataset_env_args(task: str, kwargs: dict[str, Any], state_layout: list[tuple[str, int]]) -> dict[str, Any]:
+    """A dataset's robomimic-style `env_args`: how to rebuild its env (`gym.make(task, **kwargs)`) and read its states."""
+    return {
+        "env_name": task,
+        "type": "maniskill",
+        "env_kwargs": kwargs,
+        "max_episode_steps": registered_max_steps(task),
+        "state_layout": state_layout,
+        "versions": {"mani-skill": mani_skill.__version__, "sapien": metadata.version("sapien")},
+    }
+
+
+def state_layout(sim: Any) -> list[tuple[str, int]]:
+    """(name, width) of each block of ManiSkill's flat `get_state()` of one scene, in order."""
+    return _flat_layout(sim.get_state_dict())
+
+
 def registered_max_steps(task: str) -> int | None:
     """The episode limit ManiSkill registers for `task` (the made env's own spec does not carry it)."""
     spec = REGISTERED_ENVS.get(task)
@@ -254,7 +291,7 @@ class ManiSkillEnv(PointCloudEnv):
         self._high = self._env.action_space.high.astype(np.float32).reshape(-1)
         self.box = CropBox(obs_config.crop_low, obs_config.crop_high)
         self._sort_segments()
-        self.state_layout = _flat_layout(self._sim.get_state_dict())
+        self.state_layout = state_layout(self._sim)
         self._planning_env: gym.Env | None = None
         self._stepped = False
         self._record: dict[str, Any] = {}
@@ -420,17 +457,8 @@ class ManiSkillEnv(PointCloudEnv):
         if cloud.rgb is not None:
             obs["point_rgb"] = cloud.rgb
         for name in self.obs_config.images:
-            obs[f"images/{name}"] = render_camera_rgb(self._sim)[0] if name == RENDER_CAMERA else self._cloud_camera_image(pc)
+            obs[f"images/{name}"] = camera_images(self._sim, name, pc, self.obs_config)[0]
         return obs
-
-    def _cloud_camera_image(self, pc: dict[str, Any]) -> np.ndarray:
-        """(H, W, 3) uint8 of the cloud's camera. With it the only camera, the cloud's colours are its image row by row
-        (no extra render); a robot with cameras of its own (panda_wristcam) adds theirs to the cloud, so then the
-        sensor is read by name."""
-        h, w = self.obs_config.height, self.obs_config.width
-        if pc["rgb"].shape[1] == h * w:
-            return pc["rgb"][0].cpu().numpy().reshape(h, w, 3)
-        return self._sim.unwrapped.get_sensor_images()["base_camera"]["rgb"][0].cpu().numpy()
 
     def point_groups(self) -> dict[str, int]:
         """Points of the last cloud on the robot, on the task's objects, and elsewhere (by segmentation)."""
@@ -447,11 +475,7 @@ class ManiSkillEnv(PointCloudEnv):
         self._sim.set_state(torch.as_tensor(np.asarray(state, dtype=np.float32)[None]))
 
     def camera_pose(self) -> CameraPose:
-        cam = self._sim._sensors["base_camera"]
-        m = cam.camera.get_model_matrix()[0].cpu().numpy()  # cam2world, OpenGL axes (looks along -z, +y up) as MuJoCo's
-        return CameraPose(name=self.obs_config.camera, width=self.obs_config.width, height=self.obs_config.height,
-                          fovy_deg=float(np.degrees(cam.config.fov)), position=tuple(float(v) for v in m[:3, 3]),
-                          rotation=tuple(tuple(float(v) for v in row) for row in m[:3, :3]))
+        return sensor_camera_pose(self._sim, self.obs_config)
 
     def render_rgb(self) -> np.ndarray:
         """ManiSkill's render camera (the task's own 512-px view) of the current state, for videos: the cloud's camera
@@ -459,14 +483,7 @@ class ManiSkillEnv(PointCloudEnv):
         return render_camera_rgb(self._sim)[0]
 
     def env_args(self) -> dict[str, Any]:
-        return {
-            "env_name": self.task,
-            "type": "maniskill",
-            "env_kwargs": self.env_kwargs,
-            "max_episode_steps": registered_max_steps(self.task),
-            "state_layout": self.state_layout,
-            "versions": {"mani-skill": mani_skill.__version__, "sapien": metadata.version("sapien")},
-        }
+        return dataset_env_args(self.task, self.env_kwargs, self.state_layout)
 
     def close(self) -> None:
         if self._planning_env is not None:

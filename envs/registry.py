@@ -22,6 +22,9 @@ SUITE_MODULES: dict[str, str] = {
 SUITES: tuple[str, ...] = tuple(sorted(SUITE_MODULES))
 # suite name -> "module:class" of its GPU-simulated batched env (E scenes in one process); the others run in workers
 GPU_BATCHED: dict[str, str] = {"maniskill": "envs.maniskill_batched:ManiSkillBatchedEnv"}
+# suite name -> "module:class" of its batched replay of stored states (envs/state_replay.py); the others replay one demo
+# at a time through their adapter
+STATE_REPLAY: dict[str, str] = {"maniskill": "envs.maniskill_state_replay:ManiSkillStateReplay"}
 
 _CLASSES: dict[str, type[PointCloudEnv]] = {}
 
@@ -43,13 +46,22 @@ def suite_class(suite: str) -> type[PointCloudEnv]:
     return _CLASSES[suite]
 
 
+def _named_class(table: dict[str, str], suite: str) -> type | None:
+    suite_class(suite)  # an unknown suite says so
+    if suite not in table:
+        return None
+    module, name = table[suite].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
 def gpu_batched_class(suite: str) -> type | None:
     """The suite's GPU-simulated batched env class (imported on first use), or None if it has none."""
-    suite_class(suite)  # an unknown suite says so
-    if suite not in GPU_BATCHED:
-        return None
-    module, name = GPU_BATCHED[suite].split(":")
-    return getattr(importlib.import_module(module), name)
+    return _named_class(GPU_BATCHED, suite)
+
+
+def state_replay_class(suite: str) -> type | None:
+    """The suite's batched replay of stored states (imported on first use), or None: its adapter replays them."""
+    return _named_class(STATE_REPLAY, suite)
 
 
 def make_env(suite: str, task: str, obs_config: ObsConfig | None = None, env_options: dict[str, Any] | None = None) -> PointCloudEnv:

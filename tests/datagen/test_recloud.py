@@ -112,6 +112,16 @@ def test_existing_output_with_other_settings_is_refused(source, recloud64):
     assert sha256(src) == digest
 
 
+def test_replay_options_the_suite_cannot_use_are_refused_before_anything_is_written(source, tmp_path):
+    src, digest, _ = source
+    out = tmp_path / "new.h5"
+    r = run_cli("recloud", src, "--out", out, "--replay-envs", "2")
+    assert r.returncode != 0 and "one demo at a time on the CPU" in r.stderr, r.stderr
+    r = run_cli("recloud", src, "--out", out, "--device", "cuda")  # parsing refuses it on a machine without CUDA
+    assert r.returncode != 0 and ("has no CUDA device" in r.stderr or "one demo at a time" in r.stderr), r.stderr
+    assert not list(tmp_path.iterdir()) and sha256(src) == digest
+
+
 @pytest.mark.parametrize("suite, says", [("adroit", "last substep")])
 def test_suites_that_cannot_reproduce_their_observations_are_refused(source, tmp_path, suite, says):
     from datagen.recloud import read_source
