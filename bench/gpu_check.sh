@@ -151,7 +151,7 @@ section maniskill 120 "$PY" bench/maniskill.py --device $DEV --envs 1 --steps $S
 # batched replay of the kit dataset's stored states (convert.py --from maniskill, recloud.py): episodes/s for E scenes at a
 # time, and the replayed clouds against the file's (made on the CPU); then one scene on the CPU, the same code as here
 if [ $GPU_SIM = 1 ]; then
-  section replay_gpu 90 "$PY" bench/maniskill_replay.py --data "$DATA/pick.h5" --device $DEV --replay-envs $REPLAY_ENVS \
+  section replay_gpu 150 "$PY" bench/maniskill_replay.py --data "$DATA/pick.h5" --device $DEV --replay-envs $REPLAY_ENVS \
     --episodes 2 --json "$WORK/json/replay_gpu.json"
 else
   skip replay_gpu "$NO_PHYSX"

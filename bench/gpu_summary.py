@@ -41,9 +41,8 @@ def _episode_agreement(j: dict) -> str | None:
     return f"{success}/{len(common)} same success, {length}/{len(common)} same length, largest return gap {gap:.3g}"
 
 
-def _last_row(j: dict, name: str) -> dict:
-    rows = j.get(name, {}).get("rows", [])
-    return rows[-1] if rows else {}
+def _most_scenes(j: dict, name: str) -> dict:
+    return max(j.get(name, {}).get("rows", []), key=lambda r: r.get("replay_envs", 0), default={})
 
 
 def _latency(j: dict, preset: str, batch: int, key: str) -> float | None:
@@ -64,9 +63,9 @@ TARGETS: list[Target] = [
      lambda v: v.split("/")[0] == v.split("/")[1]),
     ("CPU vs GPU simulation, same seeds (the tiny STAMP trained there)", "reported", _episode_agreement, lambda v: True),
     ("batched replay of stored states, most scenes: episodes/s (one CPU scene: replay_cpu)", "reported",
-     lambda j: _last_row(j, "replay_gpu").get("episodes_per_s"), lambda v: True),
+     lambda j: _most_scenes(j, "replay_gpu").get("episodes_per_s"), lambda v: True),
     ("GPU-replayed clouds: share of points within 1 cm of the file's (CPU) clouds", ">= 0.99",
-     lambda j: _last_row(j, "replay_gpu").get("mean_share_within_1cm"), lambda v: v >= 0.99),
+     lambda j: _most_scenes(j, "replay_gpu").get("mean_share_within_1cm"), lambda v: v >= 0.99),
 ]
 
 
@@ -114,12 +113,13 @@ def render(work: Path, j: dict[str, Any], sections: list[list[str]]) -> str:
         lines.append(f"| {preset} | {precision} | {fmt(sps.get('stamp'))} | {fmt(sps.get('flowpolicy'))} | {fmt(sps.get('dp3'))} | "
                      f"{fmt(t.get('stamp_over_flowpolicy'))} |")
     lines += ["", "## Replay of stored states (bench/maniskill_replay.py)", "",
-              "| backend | episodes | episodes/s | steps/s | clouds bit-equal to the file's | share within 1 cm | max agent_pos diff |",
+              "| backend | episodes | episodes/s | steps/s | clouds bit-equal to the file's | share of points within 1 cm | max agent_pos diff |",
               "| --- | --- | --- | --- | --- | --- | --- |"]
     for name in ("replay_gpu", "replay_cpu"):
         for r in j.get(name, {}).get("rows", []):
             lines.append(f"| {r['backend']} | {r['episodes']} | {fmt(r['episodes_per_s'])} | {fmt(r['steps_per_s'])} | "
-                         f"{r['clouds_bit_equal']}/{r['clouds_compared']} | {r['mean_share_within_1cm']:.4f} | {r['max_agent_pos_diff']:.2g} |")
+                         f"{r['clouds_bit_equal']}/{r['clouds_compared']} | {r['mean_share_within_1cm']:.4f} (min {r['min_share_within_1cm']:.4f}) | "
+                         f"{r['max_agent_pos_diff']:.2g} |")
     for name in ("eval_gpu", "eval_cpu"):
         e = j.get(name)
         if e:

@@ -20,7 +20,7 @@ import numpy as np
 
 from datagen.collection import CollectConfig
 from envs import ObsConfig, suite_class
-from envs.state_replay import StoredDemo
+from envs.state_replay import StoredDemo, make_state_replay, replay_class
 from stamp_ms.atomic_files import atomic_path, write_json_atomic
 from stamp_ms.data.hdf5_format import (
     Episode,
@@ -186,16 +186,14 @@ def import_maniskill(src: Path, out: Path, task: str | None, obs_for_task: Calla
         trajs = [(_trajectory(f, ep), ep) for ep in meta["episodes"]]
         longest = max(len(traj["actions"]) for traj, _ in trajs)
         cls = suite_class("maniskill")  # loads ManiSkill: after the checks above, which need only the files
-        from envs.maniskill_state_replay import ManiSkillStateReplay  # loaded with the suite
-
-        ManiSkillStateReplay.check(replay_envs, device)
+        replay_class("maniskill").check(replay_envs, device)
         task = cls.canonical_task(task or env_info["env_id"])
         options = {"control_mode": modes[0], "sim_backend": env_kwargs.get("sim_backend", "physx_cpu"),
                    "robot_uids": env_kwargs.get("robot_uids") or cls.task_robot(task)}
         cfg = CollectConfig(suite="maniskill", task=task, obs=obs_for_task(task),
                             max_steps=max(cls.default_max_steps(task), longest), env_options=cls.check_env_options(options))
         expert = f"maniskill-trajectory ({meta.get('source_type', 'unknown source')})"
-        with ManiSkillStateReplay(cfg, replay_envs, device) as replay:
+        with make_state_replay(cfg, replay_envs, device) as replay:
             n = write_dataset(
                 out,
                 maniskill_episodes(replay, trajs, expert),

@@ -41,9 +41,13 @@ def add_replay_arguments(g: argparse._ActionsContainer) -> None:
 
 def replay_device(text: str) -> str:
     """`cpu` or `cuda[:K]`, a CUDA device only where one exists."""
-    if text != "cpu" and not (text == "cuda" or (text.startswith("cuda:") and text[5:].isdigit())):
-        raise argparse.ArgumentTypeError(f"expected cpu or cuda[:K], got {text!r}")
-    if text != "cpu":
+    from envs.state_replay import device_type
+
+    try:
+        kind = device_type(text)
+    except StampError as e:
+        raise argparse.ArgumentTypeError(str(e)) from e
+    if kind == "cuda":
         import torch
 
         if not torch.cuda.is_available():

@@ -98,11 +98,28 @@ _ROBOT_SUBSTITUTES = {"panda_wristcam": "panda"}
 
 
 def env_kwargs(task: str, obs: ObsConfig, control_mode: str, sim_backend: str, robot_uids: str, num_envs: int = 1) -> dict[str, Any]:
-    """`gym.make` arguments of a ManiSkill env observed as `obs` says (the `workspace` camera replaces `base_camera`'s pose)."""
+    """`gym.make` arguments of a ManiSkill env observed as `obs` says (the `workspace` camera replaces `base_camera`'s pose).
+    Refuses a camera or image name this suite does not have."""
+    if obs.camera not in CAMERAS:
+        raise StampError(f"maniskill camera {obs.camera!r} is unknown; cameras: {', '.join(CAMERAS)} "
+                         "(workspace: our per-task pose; base_camera: ManiSkill's own)")
+    unknown = [c for c in obs.images if c not in (obs.camera, RENDER_CAMERA)]
+    if unknown:
+        raise StampError(f"maniskill images {unknown} are not cameras of this env; its cameras are the cloud's "
+                         f"({obs.camera}, at {obs.width} x {obs.height}) and {RENDER_CAMERA} "
+                         "(ManiSkill's human render camera, the videos' view)")
     view = WORKSPACE_VIEWS.get(task, _NEAR)
     camera = view.sensor_config(obs.width, obs.height) if obs.camera == "workspace" else {"width": obs.width, "height": obs.height}
     return {"obs_mode": "pointcloud", "num_envs": num_envs, "sim_backend": sim_backend, "control_mode": control_mode,
             "robot_uids": robot_uids, "render_mode": "rgb_array", "sensor_configs": {"base_camera": camera}}
+
+
+def make_observed_env(task: str, kwargs: dict[str, Any]) -> gym.Env:
+    """`gym.make(task, **kwargs)`, its failures as a StampError that names them."""
+    try:
+        return gym.make(task, **kwargs)
+    except Exception as e:  # ManiSkill raises assorted types for a bad control mode, robot or a missing GPU library
+        raise StampError(f"ManiSkill could not make {task} with {kwargs}: {type(e).__name__}: {e}") from e
 
 
 def render_camera_rgb(sim: Any, env_ids: Sequence[int] | None = None) -> np.ndarray:
@@ -270,21 +287,10 @@ class ManiSkillEnv(PointCloudEnv):
 
     def __init__(self, task: str, obs_config: ObsConfig, control_mode: str, sim_backend: str, robot_uids: str | None) -> None:
         super().__init__(task, obs_config)
-        if obs_config.camera not in CAMERAS:
-            raise StampError(f"maniskill camera {obs_config.camera!r} is unknown; cameras: {', '.join(CAMERAS)} "
-                             "(workspace: our per-task pose; base_camera: ManiSkill's own)")
-        unknown = [c for c in obs_config.images if c not in (obs_config.camera, RENDER_CAMERA)]
-        if unknown:
-            raise StampError(f"maniskill images {unknown} are not cameras of this env; its cameras are the cloud's "
-                             f"({obs_config.camera}, at {obs_config.width} x {obs_config.height}) and {RENDER_CAMERA} "
-                             "(ManiSkill's human render camera, the videos' view)")
         self.control_mode, self.sim_backend = control_mode, sim_backend
         self.robot_uids = robot_uids or self.default_robot(task)
         self.env_kwargs = env_kwargs(task, obs_config, control_mode, sim_backend, self.robot_uids)
-        try:
-            self._env = gym.make(task, **self.env_kwargs)
-        except Exception as e:  # ManiSkill raises assorted types for a bad control mode or robot
-            raise StampError(f"ManiSkill could not make {task} with {self.env_kwargs}: {type(e).__name__}: {e}") from e
+        self._env = make_observed_env(task, self.env_kwargs)
         self._sim = self._env.unwrapped
         self.action_dim = int(self._env.action_space.shape[-1])
         self._low = self._env.action_space.low.astype(np.float32).reshape(-1)

@@ -18,25 +18,28 @@ import torch
 from envs.env_spec import EnvSpec
 from envs.maniskill_env import ManiSkillEnv, camera_images, dataset_env_args, env_kwargs, sensor_camera_pose, state_layout
 from envs.maniskill_wrapper import PointCloudWrapper
-from envs.state_replay import StateReplay, StoredDemo, stack_frames, states_at, waves
-from stamp_ms.errors import EmptyCloudError, StampError
+from envs.state_replay import StateReplay, StoredDemo, device_type, stack_frames, states_at, waves
+from stamp_ms.errors import EmptyCloudError, PointCloudError, StampError
 from stamp_ms.pointcloud import CameraPose
 
 
 class ManiSkillStateReplay(StateReplay):
+    """E scenes of one ManiSkill env observed as the spec says; `device` cpu is physx_cpu (E = 1), cuda[:K] physx_cuda[:K]."""
+
     def __init__(self, spec: EnvSpec, num_envs: int = 1, device: str = "cpu") -> None:
-        self.check(num_envs, device)
         self.options = ManiSkillEnv.check_env_options(spec.env_options)
-        backend = "physx_cuda" if torch.device(device).type == "cuda" else self.options["sim_backend"]
+        gpu = device_type(device) == "cuda"
+        backend = f"physx_{device}" if gpu else "physx_cpu"
+        render = {"render_backend": f"sapien_{device}"} if gpu and ":" in device else {}  # both on cuda:K
         self.spec, self.num_envs = spec, num_envs
-        self.wrapper = PointCloudWrapper.from_spec(spec, num_envs, backend)
+        self.wrapper = PointCloudWrapper.from_spec(spec, num_envs, backend, **render)
         self.sim = self.wrapper.unwrapped
         self.state_layout = state_layout(self.sim)
         self.description = f"ManiSkill {backend}, {num_envs} scene{'s' * (num_envs > 1)} at a time"
 
     @classmethod
     def check(cls, num_envs: int, device: str) -> None:
-        if num_envs > 1 and torch.device(device).type != "cuda":
+        if num_envs > 1 and device_type(device) != "cuda":
             raise StampError(f"--replay-envs {num_envs} needs ManiSkill's GPU simulation (--device cuda): its CPU "
                              "simulation holds one scene per process")
 
@@ -52,21 +55,25 @@ class ManiSkillStateReplay(StateReplay):
                             raise EmptyCloudError(f"the cloud of state {t} of the demo of seed {demo.record['episode_seed']} "
                                                   "is empty: the crop box holds no point. Check the camera and the crop box "
                                                   "(--crop-low/--crop-high).")
-                        frames[e].append({k: v[e] for k, v in obs.items()})
+                        frames[e].append({k: v[e].copy() for k, v in obs.items()})  # copies: the batch can go
             yield from (stack_frames(rows) for rows in frames)
 
     def _reset(self, seeds: list[int]) -> None:
-        """Every scene to its demo's seed (the last seed again for scenes beyond the wave); a task that varies its scene
-        by seed (`reconfiguration_freq` != 0) is rebuilt, as ManiSkill's replay does."""
+        """Every scene to its demo's seed (the last seed again for scenes beyond the wave). Several scenes are rebuilt for
+        every wave: tasks that draw their objects' shapes by seed (PegInsertionSide, PickSingleYCB, ...) do so only when
+        the scene is built, and ManiSkill builds them once when num_envs > 1; one scene is rebuilt where the task asks
+        (`reconfiguration_freq`), as collection's reset."""
         seeds = seeds + [seeds[-1]] * (self.num_envs - len(seeds))
-        options = {"reconfigure": True} if self.sim.reconfiguration_freq != 0 else None
+        options = {"reconfigure": True} if self.num_envs > 1 or self.sim.reconfiguration_freq != 0 else None
         self.wrapper.reset(seed=seeds if self.num_envs > 1 else seeds[0], options=options)
 
     def _observe(self, states: np.ndarray) -> dict[str, np.ndarray]:
         """Every scene set to its row of `states` (E, D) and observed, as numpy arrays with the adapter's dtypes."""
-        self.sim.set_state(torch.as_tensor(states, dtype=torch.float32, device=self.sim.device))
-        raw = self.sim.get_obs()
-        obs = self.wrapper.observation(raw)
+        obs = self.wrapper.observe_state(states)
+        raw = self.wrapper.last_raw_obs
+        if not bool(torch.isfinite(obs["point_cloud"]).all()):
+            raise PointCloudError("a replayed cloud has NaN/inf points: the depth image is invalid. Nothing was written "
+                                  "for this wave's demos.")
         out = {"point_cloud": obs["point_cloud"].cpu().numpy().astype(np.float32),
                "agent_pos": obs["agent_pos"].cpu().numpy().astype(np.float32),
                "full_state": self.sim.get_state().cpu().numpy().astype(np.float32),

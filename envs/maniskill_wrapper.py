@@ -35,6 +35,7 @@ from envs.maniskill_env import (
     agent_state,
     env_kwargs,
     foreground,
+    make_observed_env,
     segment_groups,
 )
 from stamp_ms.errors import StampError
@@ -100,7 +101,7 @@ class PointCloudWrapper(gym.ObservationWrapper):
         robot = opts["robot_uids"] or ManiSkillEnv.default_robot(spec.task)
         backend = sim_backend or ("physx_cuda" if num_envs > 1 else opts["sim_backend"])
         kwargs = env_kwargs(spec.task, spec.obs, opts["control_mode"], backend, robot, num_envs)
-        return cls(gym.make(spec.task, **{**kwargs, **make_kwargs}), spec.obs.num_points, CropBox(spec.obs.crop_low, spec.obs.crop_high),
+        return cls(make_observed_env(spec.task, {**kwargs, **make_kwargs}), spec.obs.num_points, CropBox(spec.obs.crop_low, spec.obs.crop_high),
                    rgb=spec.obs.rgb, remove_outliers=spec.obs.remove_outliers)
 
     @classmethod
@@ -126,6 +127,7 @@ class PointCloudWrapper(gym.ObservationWrapper):
         return self.observation(raw), info
 
     def observation(self, raw: dict[str, Any]) -> dict[str, torch.Tensor]:
+        self.last_raw_obs = raw  # ManiSkill's own observation (images of the same step)
         pc = raw["pointcloud"]
         xyz = pc["xyzw"][..., :3]
         keep = foreground(pc, self._background) & crop_mask(xyz, self.box)

@@ -24,7 +24,7 @@ SUITES: tuple[str, ...] = tuple(sorted(SUITE_MODULES))
 GPU_BATCHED: dict[str, str] = {"maniskill": "envs.maniskill_batched:ManiSkillBatchedEnv"}
 # suite name -> "module:class" of its batched replay of stored states (envs/state_replay.py); the others replay one demo
 # at a time through their adapter
-STATE_REPLAY: dict[str, str] = {"maniskill": "envs.maniskill_state_replay:ManiSkillStateReplay"}
+BATCHED_REPLAY: dict[str, str] = {"maniskill": "envs.maniskill_state_replay:ManiSkillStateReplay"}
 
 _CLASSES: dict[str, type[PointCloudEnv]] = {}
 
@@ -59,9 +59,9 @@ def gpu_batched_class(suite: str) -> type | None:
     return _named_class(GPU_BATCHED, suite)
 
 
-def state_replay_class(suite: str) -> type | None:
+def batched_replay_class(suite: str) -> type | None:
     """The suite's batched replay of stored states (imported on first use), or None: its adapter replays them."""
-    return _named_class(STATE_REPLAY, suite)
+    return _named_class(BATCHED_REPLAY, suite)
 
 
 def make_env(suite: str, task: str, obs_config: ObsConfig | None = None, env_options: dict[str, Any] | None = None) -> PointCloudEnv:

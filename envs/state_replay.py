@@ -3,7 +3,7 @@
 Recloud (`datagen/recloud.py`) and the ManiSkill trajectory import (`convert.py --from maniskill`) both need
 this and nothing else of an env: no expert, no physics step. `AdapterStateReplay` does it with one adapter, a
 demo at a time, for every suite whose states re-render (`PointCloudEnv.observe_state`). A suite that can observe
-many scenes at once names its own replay in the registry's `STATE_REPLAY` (ManiSkill: E scenes of one env,
+many scenes at once names its own replay in the registry's `BATCHED_REPLAY` (ManiSkill: E scenes of one env,
 `physx_cuda` on a GPU); `make_state_replay` picks it, so the callers name no suite.
 """
 
@@ -16,7 +16,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from envs.env_spec import EnvSpec
-from envs.registry import state_replay_class
+from envs.registry import batched_replay_class
 from stamp_ms.errors import StampError
 from stamp_ms.pointcloud import CameraPose
 
@@ -25,6 +25,14 @@ from stamp_ms.pointcloud import CameraPose
 class StoredDemo:
     record: dict[str, Any]  # the demo's episode_record: the variation to reset to (its seed)
     states: np.ndarray  # (T, D) flat simulator states, one per observation
+
+
+def device_type(device: str) -> str:
+    """cpu or cuda, from `cpu` or `cuda[:K]`; anything else is refused."""
+    kind, _, index = device.partition(":")
+    if device == "cpu" or (kind == "cuda" and (not index or index.isdigit())):
+        return kind
+    raise StampError(f"device {device!r} is not cpu or cuda[:K]")
 
 
 def stack_frames(frames: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -48,7 +56,6 @@ def states_at(wave: Sequence[StoredDemo], t: int, num_envs: int) -> np.ndarray:
 class StateReplay(abc.ABC):
     """What recloud and the import call: demos' stored states in, their observations out."""
 
-    num_envs: int
     description: str  # for the run's summary: where and how many scenes at a time
 
     @classmethod
@@ -76,16 +83,13 @@ class StateReplay(abc.ABC):
 class AdapterStateReplay(StateReplay):
     """One adapter env of `spec`, one demo at a time on the CPU."""
 
-    num_envs = 1
-
     def __init__(self, spec: EnvSpec, num_envs: int = 1, device: str = "cpu") -> None:
-        self.check(num_envs, device)
         self.env = spec.make()
         self.description = f"the {spec.suite} adapter, one demo at a time"
 
     @classmethod
     def check(cls, num_envs: int, device: str) -> None:
-        if num_envs != 1 or device != "cpu":
+        if num_envs != 1 or device_type(device) != "cpu":
             raise StampError("this suite replays stored states one demo at a time on the CPU (only ManiSkill observes many "
                              "scenes at once); leave --replay-envs at 1 and --device at cpu")
 
@@ -103,11 +107,12 @@ class AdapterStateReplay(StateReplay):
 
 def replay_class(suite: str) -> type[StateReplay]:
     """The suite's batched replay if it has one, else `AdapterStateReplay`."""
-    return state_replay_class(suite) or AdapterStateReplay
+    return batched_replay_class(suite) or AdapterStateReplay
 
 
 def make_state_replay(spec: EnvSpec, num_envs: int = 1, device: str = "cpu") -> StateReplay:
-    """The replay of `spec`'s suite, `num_envs` scenes at a time on `device` (refused where it cannot)."""
+    """The replay of `spec`'s suite, `num_envs` scenes at a time on `device` (refused where it cannot): the one
+    constructor, so every replay is checked."""
     cls = replay_class(spec.suite)
     cls.check(num_envs, device)
     return cls(spec, num_envs, device)
