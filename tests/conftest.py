@@ -6,6 +6,12 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 # study at nice 19 counts too) the study tests' stages would then get little CPU. Tests only: a user's study keeps
 # Ray's default.
 os.environ.setdefault("RAY_worker_niceness", "0")
+# Two pytest-xdist workers (`make test`) on 2 cores: one compute thread per process. With torch's default of one per
+# core, two workers' OpenMP teams wait on each other (the overfit test took 24 min instead of 3.6, measured). The
+# programs the tests start inherit it, so a test's own worker processes stay one thread each too.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import signal
 import subprocess
@@ -18,9 +24,13 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """`gpu` tests run where CUDA is (bench/gpu_check.sh on a lent device) and are skipped elsewhere."""
+    """Files with slow tests first, each file's tests together and in order, so that two workers, handed whole files
+    in this order, end at about the same time instead of one of them starting a long file last. `gpu` tests run
+    where CUDA is (bench/gpu_check.sh on a lent device) and are skipped elsewhere."""
     import torch
 
+    slow_files = {item.path for item in items if "slow" in item.keywords}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: the order within each group stays
     if torch.cuda.is_available():
         return
     skip = pytest.mark.skip(reason="needs CUDA (run by bench/gpu_check.sh on a GPU machine)")

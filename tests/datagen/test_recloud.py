@@ -189,12 +189,13 @@ def test_killed_recloud_resumes_with_only_the_missing_demos(source, recloud64, t
 def test_a_maniskill_file_reclouds_with_its_own_settings_and_with_others(maniskill_dataset, tmp_path):
     """ManiSkill restores a state by kinematics: agent_pos comes back to float32 rounding (the check allows 1e-5) and
     an edge pixel may flip, so with the file's own settings nearly every cloud is bit-equal and every one is the same
-    point set within the replay's tolerance; everything but the clouds is copied. Fewer points give clouds of those."""
+    point set within the replay's tolerance; everything but the clouds is copied. (Other observation settings through
+    the same replay: tests/envs/test_maniskill_state_replay.py.)"""
     from datagen.replay import CLOUD_TOLERANCE_M, cloud_distance
 
     src, _ = maniskill_dataset
     digest = sha256(src)
-    same, fewer = tmp_path / "same.h5", tmp_path / "n256.h5"
+    same = tmp_path / "same.h5"
     r = run_cli("recloud", src, "--out", same)
     assert r.returncode == 0, r.stderr
     a, b = arrays(src), arrays(same)
@@ -204,11 +205,6 @@ def test_a_maniskill_file_reclouds_with_its_own_settings_and_with_others(maniski
     frames = [(x, y) for k in clouds for x, y in zip(a[k], b[k])]
     assert sum(np.array_equal(x, y) for x, y in frames) >= 0.95 * len(frames), "most clouds come back bit for bit"
     assert max(cloud_distance(x, y) for x, y in frames) <= CLOUD_TOLERANCE_M
-    r = run_cli("recloud", src, "--out", fewer, "--num-points", "256")
-    assert r.returncode == 0, r.stderr
-    c = arrays(fewer)
-    assert all(c[k].shape == (*a[k].shape[:1], 256, 3) for k in clouds)
-    assert all(np.array_equal(a[k], c[k]) for k in a if k not in clouds)
     assert sha256(src) == digest  # the input is only read
 
 

@@ -16,9 +16,9 @@ pytestmark = pytest.mark.slow  # collects a ManiSkill dataset: `make test-fast` 
 def test_one_scene_on_the_cpu_observes_stored_states_as_the_adapter_does(maniskill_dataset):
     data, _ = maniskill_dataset
     with open_dataset(data) as f:
-        demos = [StoredDemo(demo_attrs(g)["episode_record"], read_array(g, "states")[::5])  # every 5th state: shorter
+        demos = [StoredDemo(demo_attrs(g)["episode_record"], read_array(g, "states")[::10])  # every 10th state: shorter
                  for g in (demo_group(f, k) for k in demo_keys(f))]
-        stored_agent_pos = read_array(demo_group(f, demo_keys(f)[0]), "obs/agent_pos")[::5]
+        stored_agent_pos = read_array(demo_group(f, demo_keys(f)[0]), "obs/agent_pos")[::10]
     spec = EnvSpec.from_file(data)
     # colours, the cloud camera's image and outlier removal too: every observation option the replay must honour
     spec = dataclasses.replace(spec, obs=dataclasses.replace(spec.obs, num_points=256, rgb=True, images=("workspace",),

@@ -207,31 +207,31 @@ def test_a_failing_stage_is_named_and_the_others_finish(finished_study):
     assert status["collect-adroit-door"]["status"] == "failed"
     assert status["train-adroit-door-stamp-seed0"]["status"] == "blocked"
     good = [s for s in status.values() if "adroit-door" not in s["id"]]
-    assert len(good) == 10 and all(s["status"] == "done" for s in good)
+    assert len(good) == 5 and all(s["status"] == "done" for s in good)
     table = (out / "report" / "table.md").read_text()
     assert "| Broken | door | stamp | 0 of 1 | seed 0 blocked: train (needs collect adroit/door, which failed)" in table
-    assert "| all | stamp | 3 × 1 | incomplete (1 of 3 runs without a number)" in table
+    assert "| all | stamp | 2 × 1 | incomplete (1 of 2 runs without a number)" in table
     assert (out / "report" / "metaworld_easy.png").stat().st_size > 0
 
 
 @pytest.mark.slow
 def test_a_killed_study_reruns_only_what_was_not_finished(finished_study, tmp_path):
-    """The finished study with drawer-close's trainings and evaluations undone (so that the test runs 4 stages, not
-    15), run again and killed once its first training has finished, then run to the end."""
+    """The finished study with DP3's training and evaluation undone (so that the test runs 2 stages, not 10), run again
+    and killed once that training has finished, then run to the end."""
     study, done_out, _ = finished_study
     out = tmp_path / "out"
     shutil.copytree(done_out, out)
-    undone = [p.stem for p in (out / "done").glob("*-metaworld-drawer-close-*.json")]
-    assert sorted(n.split("-")[0] for n in undone) == ["eval", "eval", "train", "train"]
+    undone = [p.stem for p in (out / "done").glob("*-metaworld-button-press-dp3-*.json")]
+    assert sorted(n.split("-")[0] for n in undone) == ["eval", "train"]
     for name in undone:
         (out / "done" / f"{name}.json").unlink()
         (out / "logs" / f"{name}.log").unlink()
-    shutil.rmtree(out / "runs" / "metaworld" / "drawer-close")
+    shutil.rmtree(out / "runs" / "metaworld" / "button-press" / "dp3")
     shutil.rmtree(out / "report")
     before = {p.name for p in (out / "done").glob("*.json")}
     proc = study_cli("run", study, "--out", out, background=True)
     deadline = time.time() + 600
-    while time.time() < deadline and not list((out / "done").glob("train-*drawer-close*.json")) and proc.poll() is None:
+    while time.time() < deadline and not list((out / "done").glob("train-*button-press-dp3*.json")) and proc.poll() is None:
         time.sleep(0.5)
     assert proc.poll() is None, proc.communicate()[0]
     os.kill(proc.pid, signal.SIGKILL)  # the driver, with its local Ray, mid-study
@@ -262,11 +262,11 @@ def test_report_names_a_missing_cell(finished_study, tmp_path):
     _, done_out, _ = finished_study
     out = tmp_path / "copy"
     shutil.copytree(done_out, out, ignore=shutil.ignore_patterns("*.pt", "tb", "data"))
-    (out / "runs" / "metaworld" / "drawer-close" / "dp3" / "seed0" / "eval.json").unlink()
+    (out / "runs" / "metaworld" / "button-press" / "dp3" / "seed0" / "eval.json").unlink()
     md, files = write_report(out)
-    assert "| MetaWorld Easy | drawer-close | dp3 | 0 of 1 | seed 0 missing: no final evaluation |" in md
-    assert "| MetaWorld Easy | dp3 | 2 × 1 | " in md and "incomplete (1 of 2 runs without a number)" in md
-    assert "drawer-close dp3 seed 0: missing: no final evaluation" in md
+    assert "| MetaWorld Easy | button-press | dp3 | 0 of 1 | seed 0 missing: no final evaluation |" in md
+    assert "| MetaWorld Easy | dp3 | 1 × 1 | " in md and "incomplete (1 of 1 runs without a number)" in md
+    assert "button-press dp3 seed 0: missing: no final evaluation" in md
     r = study_cli("report", out)
     assert r.returncode == 0 and "missing: no final evaluation" in r.stdout
 
@@ -279,7 +279,7 @@ def test_a_kept_study_continues_without_its_checkpoints(finished_study, tmp_path
     keeps its record's finish time, so what was trained on it stays done; the unfinished stages are still to run."""
     study, done_out, _ = finished_study
     r = study_cli("keep", done_out, "--to", tmp_path / "kept")
-    assert r.returncode == 0 and "kept 10 of 15 stages" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "kept 5 of 10 stages" in r.stdout, r.stdout + r.stderr
     kept = tmp_path / "kept"
     assert not list(kept.rglob("*.pt")) and not list(kept.rglob("*.h5")) and not (kept / "logs").exists()
     out = tmp_path / "again"
@@ -287,8 +287,8 @@ def test_a_kept_study_continues_without_its_checkpoints(finished_study, tmp_path
     stages = {s.id: s for s in plan_stages(load_study(out / "study.toml"), "cpu")}
     states = {i: state_on_disk(s, out)[0] for i, s in stages.items()}
     collects = [i for i in stages if i.startswith("collect-metaworld-")]
-    assert len(collects) == 2 and all(states[i] == "todo" for i in collects) and states["collect-adroit-door"] == "todo"
-    assert sum(v == "done" for v in states.values()) == 8
+    assert len(collects) == 1 and all(states[i] == "todo" for i in collects) and states["collect-adroit-door"] == "todo"
+    assert sum(v == "done" for v in states.values()) == 4
     before = read_json(record_path(collects[0], out))
     assert execute(stages[collects[0]], str(out), 1)["status"] == "done"  # the real collection, made again
     after = read_json(record_path(collects[0], out))
@@ -296,7 +296,7 @@ def test_a_kept_study_continues_without_its_checkpoints(finished_study, tmp_path
     assert all(state_on_disk(s, out)[0] == "done" for i, s in stages.items() if states[i] == "done")
     easy = lambda o: [line for line in (o / "report" / "table.md").read_text().splitlines() if line.startswith("| MetaWorld Easy |")]
     write_report(out)
-    assert easy(out) == easy(done_out) and len(easy(out)) == 6  # 2 policies; 2 tasks x 2 policies
+    assert easy(out) == easy(done_out) and len(easy(out)) == 4  # 2 policies; 1 task x 2 policies
     (out / "runs" / "metaworld" / "button-press" / "stamp" / "seed0" / "eval.json").unlink()  # its checkpoint is gone too
     states = {s.id: state_on_disk(s, out)[0] for s in plan_stages(load_study(out / "study.toml"), "cpu")}
     assert states["train-metaworld-button-press-stamp-seed0"] == "todo"  # retrained: its evaluation needs a checkpoint
