@@ -12,6 +12,7 @@ from tests.conftest import REPO
 SCRIPTS = tomllib.loads((Path(REPO) / "pyproject.toml").read_text())["project"]["scripts"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
 def test_console_command_prints_the_scripts_help(name):
     module = SCRIPTS[name].split(":")[0]

@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from bench.gpu_summary import render
 from tests.conftest import REPO
 
@@ -51,6 +53,7 @@ def test_a_check_with_no_numbers_reads_dashes_not_zeros(tmp_path):
     assert "### install: exit 1" in md and "(no log)" in md
 
 
+@pytest.mark.slow
 def test_the_open3d_reference_is_what_torch_samples_on_the_cpu(tmp_path):
     ref = tmp_path / "ref.npz"
     for args in (["--write-reference", ref], ["--batch", "1", "--points", "2048", "--reference", ref, "--json", tmp_path / "f.json"]):

@@ -1,6 +1,7 @@
 
 import h5py
 import numpy as np
+import pytest
 
 from datagen.collection import CollectConfig, PartsDir
 from datagen.recloud import sha256_of as sha
@@ -8,6 +9,7 @@ from stamp_ms.data import read_info
 from tests.conftest import kill_collection, run_cli
 
 
+@pytest.mark.slow
 def test_real_collection(reach_dataset):
     out, r = reach_dataset
     assert "kept 2 / tried" in r.stdout
@@ -58,6 +60,7 @@ def test_mismatched_settings_are_refused(reach_dataset):
     assert sha(out) == before
 
 
+@pytest.mark.slow
 def test_extending_keeps_existing_demos(tmp_path, reach_dataset):
     src, _ = reach_dataset
     out = tmp_path / "more.h5"
@@ -71,6 +74,7 @@ def test_extending_keeps_existing_demos(tmp_path, reach_dataset):
             assert np.array_equal(a[f"data/{k}/obs/point_cloud"][()], b[f"data/{k}/obs/point_cloud"][()])
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_with_only_missing_episodes(tmp_path):
     out = tmp_path / "resume.h5"
     done_before = kill_collection(["--task", "reach", "--episodes", "4", "--max-steps", "80"], out, parts_done=2, timeout=240)
@@ -94,6 +98,7 @@ def test_killed_run_resumes_with_only_missing_episodes(tmp_path):
     assert not parts.exists()
 
 
+@pytest.mark.slow
 def test_bad_arguments_fail_clearly(tmp_path):
     r = run_cli("collect", "--task", "reach", "--episodes", "0", "--out", tmp_path / "x.h5")
     assert r.returncode != 0 and "must be at least 1" in r.stderr
@@ -125,6 +130,7 @@ def test_list_tasks():
     assert r.returncode == 0 and len(r.stdout.split()) == 50
 
 
+@pytest.mark.slow
 def test_images_beside_the_clouds_are_stored_inspected_and_exported(tmp_path):
     """--images: each camera's uint8 RGB frames under obs/images/<camera>, upright, beside an unchanged cloud; the
     summary lists them and the LeRobot export carries them as image features (one PNG per frame)."""

@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import zarr
 
 from stamp_ms.data import WindowConfig, WindowDataset, read_info
@@ -23,6 +24,7 @@ def write_dp3_zarr(path, ends=(10, 25), n_points=64, rgb=True):
     return pc
 
 
+@pytest.mark.slow
 def test_dp3_zarr_converts_and_trains(tmp_path):
     src = tmp_path / "metaworld_reach_expert.zarr"
     pc = write_dp3_zarr(src)

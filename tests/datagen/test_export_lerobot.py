@@ -151,6 +151,7 @@ def check_export(src, out, fps: int) -> list[dict]:
     return rows
 
 
+@pytest.mark.slow
 def test_collected_dataset_exports_value_for_value(reach_rgb, tmp_path):
     out = tmp_path / "reach-lerobot"
     r = run_cli("convert", "--to", "lerobot", reach_rgb, "--out", out)

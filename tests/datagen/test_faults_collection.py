@@ -28,6 +28,7 @@ def _wait_for(cond, timeout=240.0):
     return False
 
 
+@pytest.mark.slow
 def test_second_collection_into_the_same_output_refuses_at_once(tmp_path):
     out = tmp_path / "two.h5"
     first = subprocess.Popen([sys.executable, "datagen/collect.py", *REACH, "--episodes", "3", "--out", str(out)], cwd=REPO,
@@ -41,6 +42,7 @@ def test_second_collection_into_the_same_output_refuses_at_once(tmp_path):
     assert not lock_path(out).exists()
 
 
+@pytest.mark.slow
 def test_ctrl_c_with_workers_keeps_the_parts_and_prints_one_message(tmp_path):
     out = tmp_path / "r.h5"
     r = ctrl_c(["datagen/collect.py", *REACH, "--episodes", "6", "--workers", "2", "--out", out],
@@ -51,6 +53,7 @@ def test_ctrl_c_with_workers_keeps_the_parts_and_prints_one_message(tmp_path):
     assert len(PartsDir(out).done()) >= 1 and not out.exists()
 
 
+@pytest.mark.slow
 def test_second_training_into_the_same_out_refuses(tmp_path, reach_dataset):
     data, _ = reach_dataset
     out = tmp_path / "run"
@@ -99,6 +102,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 def test_killed_collection_leaves_no_orphan_workers(tmp_path):
     out = tmp_path / "orphans.h5"
     proc = subprocess.Popen([sys.executable, "datagen/collect.py", *REACH, "--episodes", "6", "--workers", "2", "--out", str(out)],
@@ -128,6 +132,7 @@ def test_unwritable_output_is_a_clear_error(tmp_path):
     assert r.returncode == 2 and "cannot create files in /proc" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 def test_rerun_that_only_assembles_says_so(tmp_path):
     out = tmp_path / "leftover.h5"
     cls = suite_class("metaworld")

@@ -51,6 +51,7 @@ def assert_clear(r, *words: str) -> None:
         assert w in r.stderr, (w, r.stderr[-3000:])
 
 
+@pytest.mark.slow
 def test_a_demo_without_actions_is_named_by_inspect_and_replay(tiny_dataset, tmp_path):
     bad = damaged_copy(tiny_dataset, tmp_path / "no_actions.h5")
     drop_array(bad, "data/demo_1/actions")

@@ -3,11 +3,13 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from datagen.replay import CLOUD_TOLERANCE_M, ReplayReport, cloud_distance, replay_demo
 from tests.conftest import REPO, run_cli
 
 
+@pytest.mark.slow
 def test_replay_of_a_collected_demo_succeeds_exactly(reach_dataset):
     out, _ = reach_dataset
     rep = replay_demo(str(out), 1)
@@ -29,6 +31,7 @@ def test_clouds_are_compared_as_sets_and_a_real_drift_fails():
     assert not ReplayReport("demo_0", 10, True, True, 1e-3, 0.0, 0.0, 10).ok()  # states drifted: no longer the same run
 
 
+@pytest.mark.slow
 def test_inspect_cli_summary_render_and_replay(reach_dataset, tmp_path):
     out, _ = reach_dataset
     png = tmp_path / "c.png"

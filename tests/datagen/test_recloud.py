@@ -53,6 +53,7 @@ def recloud64(source):
     return out, r
 
 
+@pytest.mark.slow
 def test_own_settings_reproduce_the_clouds_bit_for_bit(source, tmp_path):
     src, digest, collect_out = source
     out = tmp_path / "same.h5"
@@ -77,6 +78,7 @@ def test_own_settings_reproduce_the_clouds_bit_for_bit(source, tmp_path):
     assert again.returncode == 0 and "nothing to do" in again.stdout, again.stderr
 
 
+@pytest.mark.slow
 def test_another_point_count_changes_only_the_clouds(source, recloud64):
     src, digest, _ = source
     out, _ = recloud64
@@ -99,6 +101,7 @@ def test_another_point_count_changes_only_the_clouds(source, recloud64):
     assert sha256(src) == digest
 
 
+@pytest.mark.slow
 def test_existing_output_with_other_settings_is_refused(source, recloud64):
     src, digest, _ = source
     out, _ = recloud64
@@ -160,6 +163,7 @@ def test_file_without_states_missing_or_corrupt_input_is_refused(tmp_path):
         read_source(corrupt)
 
 
+@pytest.mark.slow
 def test_killed_recloud_resumes_with_only_the_missing_demos(source, recloud64, tmp_path):
     from datagen.recloud import RecloudParts
 
@@ -186,6 +190,7 @@ def test_killed_recloud_resumes_with_only_the_missing_demos(source, recloud64, t
     assert sha256(src) == digest
 
 
+@pytest.mark.slow
 def test_a_maniskill_file_reclouds_with_its_own_settings_and_with_others(maniskill_dataset, tmp_path):
     """ManiSkill restores a state by kinematics: agent_pos comes back to float32 rounding (the check allows 1e-5) and
     an edge pixel may flip, so with the file's own settings nearly every cloud is bit-equal and every one is the same
@@ -208,6 +213,7 @@ def test_a_maniskill_file_reclouds_with_its_own_settings_and_with_others(maniski
     assert sha256(src) == digest  # the input is only read
 
 
+@pytest.mark.slow
 def test_images_are_added_to_a_stored_file_and_an_unknown_camera_is_named(source, tmp_path):
     src, digest, _ = source
     out = tmp_path / "with_images.h5"

@@ -23,6 +23,7 @@ def pool():
     env.close()
 
 
+@pytest.mark.slow
 def test_reset_a_subset_step_all_as_tensors(pool):
     obs = pool.reset([0, 1], [EpisodeStart(0, 7), EpisodeStart(1, 8)])
     assert obs["point_cloud"].shape == (2, SPEC.obs.num_points, 3) and torch.is_tensor(obs["agent_pos"])
@@ -53,6 +54,7 @@ def test_an_episode_can_start_from_a_given_state(pool):
     assert not np.allclose(plain["agent_pos"][0].numpy(), moved["agent_pos"], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_a_killed_worker_is_reported_and_replaced(pool):
     pool.reset([0, 1], [EpisodeStart(0, 1), EpisodeStart(1, 2)])
     old = pool.worker_pids()

@@ -33,6 +33,7 @@ def envs():
     single.close()
 
 
+@pytest.mark.slow
 def test_an_episode_starts_where_collection_starts_it(envs):
     batched, single = envs
     for seed in (11, 12):

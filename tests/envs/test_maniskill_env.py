@@ -26,6 +26,7 @@ def test_import_envs_loads_no_simulator():
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.slow
 def test_observation_shapes_and_dtypes(pick_cube):
     obs = pick_cube.reset(7)
     assert obs["point_cloud"].shape == (1024, 3) and obs["point_cloud"].dtype == np.float32

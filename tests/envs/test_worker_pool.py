@@ -34,6 +34,7 @@ def test_gym_adapter_matches_the_env_and_idles_after_the_last_step():
         raw.close()
 
 
+@pytest.mark.slow
 def test_vector_env_resets_only_the_masked_worker():
     vec = make_vector_env(SPEC, 2)
     try:

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.conftest import REPO
 
 spec = importlib.util.spec_from_file_location("stamp_diagnosis", Path(REPO) / "scripts" / "stamp_diagnosis.py")
@@ -80,6 +82,7 @@ def _cfg():
     return load_study(Path(REPO) / "studies" / "stamp-diagnosis.toml")
 
 
+@pytest.mark.slow
 def test_the_script_reads_a_study_folder_and_writes_between_the_markers(tmp_path):
     cfg = _cfg()
     (tmp_path / "study.toml").write_text(cfg.source)

@@ -3,6 +3,7 @@ Table I's arithmetic on synthetic runs; a real local-Ray study end to end (studi
 task that does not exist), a driver killed mid-study and rerun, report on a missing cell. Ray starts three
 times in this file (about 5 s each); the two full studies take ~2 minutes each on 2 cores."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -121,6 +122,7 @@ def fake_finished_training(out: Path, stage, collect_finished: str = "t0") -> No
     write_json_atomic(record_path(stage.id, out), {"settings": stage.settings, "inputs": {stage.needs[0]: collect_finished}})
 
 
+@pytest.mark.slow
 def test_a_misspelt_task_or_key_is_refused_before_anything_runs(tmp_path):
     """Issue #26: a task no suite has, or a [train] key run.py does not know, is refused with the key to fix and the
     nearest right one, before Ray starts or a folder is made."""
@@ -163,6 +165,7 @@ def test_done_means_same_settings_same_inputs_and_valid_outputs(tmp_path):
 def test_table_i_averages_tasks_per_seed_and_never_over_holes(tmp_path):
     cfg = load_study(SMOKE)
     cfg.seeds = [0, 1]
+    cfg.groups = [dataclasses.replace(cfg.groups[0], tasks=("button-press", "drawer-close"))]  # the smoke study has one
     rate = {("button-press", 0): 0.2, ("button-press", 1): 0.4, ("drawer-close", 0): 0.6, ("drawer-close", 1): 1.0}
     cells = [Cell("MetaWorld Easy", "metaworld", t, p, s, paper_style=rate[t, s], best=2, evaluations=2, episodes_per_evaluation=10,
                   final_ema=rate[t, s] / 2, final_episodes=20) for t in ("button-press", "drawer-close") for p in cfg.policies

@@ -68,10 +68,11 @@ def test_loss_decreases(small_dataset, tmp_path, policy):
 
 
 def test_tiny_stamp_overfits_one_demo_and_one_step_sampling_reproduces_it(small_dataset, tmp_path):
-    """One demo, 1000 steps (~2.5 min on 2 cores). Delta t = 0.1 instead of the spec's 0.01 so that the data
-    reaches the flow within a CPU test's budget: the data enters the consistency loss only through samples
-    whose r reaches a segment end, 20% of a batch instead of 2%. Measured: MSE 0.32 of the action variance."""
-    tr = trainer(small_dataset, tmp_path / "fit", steps=1000, lr=2e-3, model={"cfm_delta_t": 0.1}, seed=0)
+    """One demo, 1000 steps of batch 16 (3 min on one core beside another test). Delta t = 0.1 instead of the spec's
+    0.01 so that the data reaches the flow within a CPU test's budget: the data enters the consistency loss only
+    through samples whose r reaches a segment end, 20% of a batch instead of 2%. Measured: MSE 0.36 of the action
+    variance (0.32 with batch 32, at 1.5 x the time; batch 16 at lr 3e-3 or 4e-3 does not fit: 1.3, 1.8)."""
+    tr = trainer(small_dataset, tmp_path / "fit", steps=1000, batch=16, lr=2e-3, model={"cfm_delta_t": 0.1}, seed=0)
     tr.train(progress=False)
     ds = WindowDataset(small_dataset, WindowConfig(8, 4, 4), split="train")
     b = window_batch(ds, range(len(ds)))
