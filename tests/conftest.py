@@ -13,6 +13,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("MKL_NUM_THREADS", "1")
 
+import pathlib
 import signal
 import subprocess
 import sys
@@ -21,16 +22,22 @@ import time
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO_PATH = pathlib.Path(REPO)
+# The longest files, longest first (measured: `pytest --durations=0`, minutes summed per file, one process): handed out
+# first, so that no worker starts one of them while the other has only short files left.
+LONGEST_FILES = ("tests/train/test_trainer.py", "tests/train/test_study.py", "tests/datagen/test_recloud.py",
+                 "tests/train/test_eval.py", "tests/train/test_eval_maniskill.py")
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """Files with slow tests first, each file's tests together and in order, so that two workers, handed whole files
-    in this order, end at about the same time instead of one of them starting a long file last. `gpu` tests run
+    """The longest files first, then the other files with slow tests, each file's tests together and in order, so that
+    two workers, handed whole files in this order, end at about the same time instead of one starting a long file last. `gpu` tests run
     where CUDA is (bench/gpu_check.sh on a lent device) and are skipped elsewhere."""
     import torch
 
     slow_files = {item.path for item in items if "slow" in item.keywords}
-    items.sort(key=lambda item: item.path not in slow_files)  # stable: the order within each group stays
+    longest = {REPO_PATH / f: i for i, f in enumerate(LONGEST_FILES)}
+    items.sort(key=lambda item: (longest.get(item.path, len(longest)), item.path not in slow_files))  # stable sort
     if torch.cuda.is_available():
         return
     skip = pytest.mark.skip(reason="needs CUDA (run by bench/gpu_check.sh on a GPU machine)")

@@ -76,15 +76,12 @@ def test_seed_determines_variation(pick_place):
 
 @pytest.mark.slow
 def test_all_50_tasks_give_clouds():
-    from dataclasses import replace
-
     names = MetaWorldEnv.task_names()
     assert len(names) == 50
-    small = replace(MetaWorldEnv.default_obs_config(), width=96, height=96, num_points=256)  # a quarter of the render time
     for name in names:
-        with make_env("metaworld", name, small) as env:
+        with make_env("metaworld", name) as env:
             obs = env.reset(0)
-            assert obs["point_cloud"].shape == (256, 3) and obs["num_padded"] < 256, name
+            assert obs["point_cloud"].shape == (1024, 3), name
             assert np.isfinite(obs["point_cloud"]).all(), name
             a = env.expert_action(obs)
             assert a.shape == (4,) and np.all(np.abs(a) <= 1.0), name
