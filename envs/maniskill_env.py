@@ -17,7 +17,7 @@ import inspect
 import math
 from dataclasses import dataclass
 from importlib import metadata
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import gymnasium as gym
 import mani_skill
@@ -33,6 +33,9 @@ from envs.base import ExpertFailed, ObsConfig, PointCloudEnv, StepCallback, Step
 from envs.registry import register_suite
 from stamp_ms.errors import StampError
 from stamp_ms.pointcloud import CameraPose, CropBox, make_cloud
+
+if TYPE_CHECKING:
+    from envs.env_spec import EnvSpec
 
 # Without CUDA ManiSkill warns on every env that it renders on the CPU: that is this suite's normal case.
 _maniskill_logger.addFilter(lambda record: "CUDA device was not found" not in record.getMessage())
@@ -495,3 +498,11 @@ class ManiSkillEnv(PointCloudEnv):
         if self._planning_env is not None:
             self._planning_env.close()
         self._env.close()
+
+
+def spec_env_kwargs(spec: EnvSpec, sim_backend: str | None = None, num_envs: int = 1) -> dict[str, Any]:
+    """`env_kwargs` of an env spec: its control mode, its robot (else the task's default), `sim_backend` (else the
+    spec's) and `num_envs` scenes."""
+    opts = ManiSkillEnv.check_env_options(spec.env_options)
+    robot = opts["robot_uids"] or ManiSkillEnv.default_robot(spec.task)
+    return env_kwargs(spec.task, spec.obs, opts["control_mode"], sim_backend or opts["sim_backend"], robot, num_envs)

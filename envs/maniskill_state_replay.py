@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from envs.env_spec import EnvSpec
-from envs.maniskill_env import ManiSkillEnv, camera_images, dataset_env_args, env_kwargs, sensor_camera_pose, state_layout
-from envs.maniskill_wrapper import PointCloudWrapper
+from envs.maniskill_env import camera_images, dataset_env_args, sensor_camera_pose, spec_env_kwargs, state_layout
+from envs.maniskill_wrapper import PointCloudWrapper, cloud_empty
 from envs.state_replay import StateReplay, StoredDemo, device_type, stack_frames, states_at, waves
 from stamp_ms.errors import EmptyCloudError, PointCloudError, StampError
 from stamp_ms.pointcloud import CameraPose
@@ -27,7 +27,6 @@ class ManiSkillStateReplay(StateReplay):
     """E scenes of one ManiSkill env observed as the spec says; `device` cpu is physx_cpu (E = 1), cuda[:K] physx_cuda[:K]."""
 
     def __init__(self, spec: EnvSpec, num_envs: int = 1, device: str = "cpu") -> None:
-        self.options = ManiSkillEnv.check_env_options(spec.env_options)
         gpu = device_type(device) == "cuda"
         backend = f"physx_{device}" if gpu else "physx_cpu"
         render = {"render_backend": f"sapien_{device}"} if gpu and ":" in device else {}  # both on cuda:K
@@ -49,9 +48,10 @@ class ManiSkillStateReplay(StateReplay):
             frames: list[list[dict[str, np.ndarray]]] = [[] for _ in wave]
             for t in range(max(len(d.states) for d in wave)):
                 obs = self._observe(states_at(wave, t, self.num_envs))
+                empty = cloud_empty(obs, self.wrapper.num_points)
                 for e, demo in enumerate(wave):
                     if t < len(demo.states):
-                        if obs["num_padded"][e] >= self.wrapper.num_points:
+                        if empty[e]:
                             raise EmptyCloudError(f"the cloud of state {t} of the demo of seed {demo.record['episode_seed']} "
                                                   "is empty: the crop box holds no point. Check the camera and the crop box "
                                                   "(--crop-low/--crop-high).")
@@ -86,9 +86,7 @@ class ManiSkillStateReplay(StateReplay):
 
     def env_args(self) -> dict[str, Any]:
         """The `env_args` of a dataset of these demos: the one-scene env of the spec, whatever this replay renders on."""
-        robot = self.options["robot_uids"] or ManiSkillEnv.default_robot(self.spec.task)
-        kwargs = env_kwargs(self.spec.task, self.spec.obs, self.options["control_mode"], self.options["sim_backend"], robot)
-        return dataset_env_args(self.spec.task, kwargs, self.state_layout)
+        return dataset_env_args(self.spec.task, spec_env_kwargs(self.spec), self.state_layout)
 
     def camera_pose(self) -> CameraPose:
         return sensor_camera_pose(self.sim, self.spec.obs)

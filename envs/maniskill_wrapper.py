@@ -31,12 +31,11 @@ from envs.env_spec import EnvSpec
 from envs.maniskill_env import (
     MANISKILL_CROP_HIGH,
     MANISKILL_CROP_LOW,
-    ManiSkillEnv,
     agent_state,
-    env_kwargs,
     foreground,
     make_observed_env,
     segment_groups,
+    spec_env_kwargs,
 )
 from stamp_ms.errors import StampError
 from stamp_ms.pointcloud import CropBox, farthest_point_sample
@@ -97,10 +96,7 @@ class PointCloudWrapper(gym.ObservationWrapper):
         `make_kwargs` go on to `gym.make`."""
         if spec.suite != "maniskill":
             raise StampError(f"{spec.suite}/{spec.task} is not a ManiSkill task; PointCloudWrapper wraps ManiSkill envs")
-        opts = ManiSkillEnv.check_env_options(spec.env_options)
-        robot = opts["robot_uids"] or ManiSkillEnv.default_robot(spec.task)
-        backend = sim_backend or ("physx_cuda" if num_envs > 1 else opts["sim_backend"])
-        kwargs = env_kwargs(spec.task, spec.obs, opts["control_mode"], backend, robot, num_envs)
+        kwargs = spec_env_kwargs(spec, sim_backend or ("physx_cuda" if num_envs > 1 else None), num_envs)
         return cls(make_observed_env(spec.task, {**kwargs, **make_kwargs}), spec.obs.num_points, CropBox(spec.obs.crop_low, spec.obs.crop_high),
                    rgb=spec.obs.rgb, remove_outliers=spec.obs.remove_outliers)
 
