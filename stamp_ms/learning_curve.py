@@ -6,11 +6,6 @@ import json
 import os
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
 PANELS = (("train/loss", "training loss", True), ("eval/val_action_mse", "held-out action MSE (EMA)", True),
           ("eval/success_rate", "rollout success rate (EMA)", False))
 
@@ -21,7 +16,13 @@ def read_metrics(path: str | os.PathLike) -> list[dict]:
 
 
 def plot_learning_curve(metrics_path: str | os.PathLike, out_png: str | os.PathLike, title: str = "") -> Path:
-    """One panel per logged series that exists, against the optimiser step."""
+    """One panel per logged series that exists, against the optimiser step. Matplotlib is imported here: every
+    program that trains imports this module, and pyplot costs ~0.6 s of each one's start."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     rows = read_metrics(metrics_path)
     panels = [(k, label, log) for k, label, log in PANELS if any(k in r for r in rows)]
     if not panels:

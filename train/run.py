@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from OUT/latest.pt")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader worker processes")
-    p.add_argument("--save-every", type=positive_int, default=1000, help="steps between latest.pt writes")
+    p.add_argument("--save-every", type=positive_int, default=1000,
+                   help="steps between latest.pt writes (also written at every evaluation and at the end)")
     p.add_argument("--eval-every", type=non_negative_int, default=200, help="epochs between evaluations (0: only at the end)")
     p.add_argument("--wandb", action="store_true", help="also log the scalars to Weights & Biases (pip install 'stamp-ms[wandb]'; "
                    "WANDB_MODE=offline logs without an account)")

@@ -61,7 +61,10 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     num_workers: int = 0
-    save_every: int = 1000  # steps between latest.pt writes (and at every epoch end)
+    # steps between latest.pt writes (also written at every evaluation and at the end). Not at every epoch end: a
+    # paper-size checkpoint is ~3 GB, a tiny one 42 MB, and an epoch of a small dataset a few steps (resume is exact
+    # from any step, an epoch's middle included)
+    save_every: int = 1000
     eval_every: int = 200  # epochs between evaluations
     log_every: int = 10  # steps between scalar logs
     wandb_project: str | None = None  # mirror the scalars to this W&B project; None: no W&B (never imported)
@@ -365,8 +368,8 @@ class Trainer:
         st.batch_in_epoch = 0
         if self.tcfg.eval_every and st.epoch % self.tcfg.eval_every == 0:
             self.evaluate()
-        if self.rank == 0:
-            self.save("latest.pt")
+            if self.rank == 0:
+                self.save("latest.pt")
 
     def _finish(self) -> None:
         """The final evaluation (unless the last epoch just had it), the last checkpoint, the loggers closed."""

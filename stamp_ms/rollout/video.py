@@ -14,9 +14,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-import imageio.v2 as imageio
 import numpy as np
-from matplotlib import colormaps
 from PIL import Image, ImageDraw, ImageFont
 
 from stamp_ms.atomic_files import atomic_path
@@ -38,6 +36,8 @@ def _view_rotation(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
 def cloud_image(points: np.ndarray, low: Sequence[float], high: Sequence[float], size: int = 256,
                 azimuth_deg: float = 150.0, elevation_deg: float = 35.0, radius_px: int = 1) -> np.ndarray:
     """(N, 3) world points inside the box low..high -> (size, size, 3) uint8 picture."""
+    from matplotlib import colormaps  # here, not at the top: every evaluating program imports this module
+
     low, high = np.asarray(low, float), np.asarray(high, float)
     centre, half = (low + high) / 2, 0.6 * float(np.max(high - low))  # the box's longest side, with a margin
     view = (points - centre) @ _view_rotation(azimuth_deg, elevation_deg).T  # (N, 3): right, up, depth
@@ -97,6 +97,8 @@ def compose_frame(rgb: np.ndarray, points: np.ndarray, low: Sequence[float], hig
 
 def write_video(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: int = 20) -> Path:
     """Encode H.264 MP4 (yuv420p: opens in browsers and players); written under a temp name, then renamed."""
+    import imageio.v2 as imageio
+
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp, imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=16) as w:
         for f in frames:

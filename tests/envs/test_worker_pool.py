@@ -8,7 +8,8 @@ import pytest
 
 from envs import make_env, suite_class
 from envs.env_spec import EnvSpec
-from envs.worker_pool import WORKER_THREAD_VARS, PointCloudGymEnv, make_vector_env, single_threaded_children
+from envs.gym_env import PointCloudGymEnv
+from envs.worker_pool import WORKER_THREAD_VARS, make_vector_env, single_threaded_children
 from stamp_ms.errors import StampError
 
 SPEC = EnvSpec("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=5)

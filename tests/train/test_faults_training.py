@@ -76,7 +76,7 @@ def test_non_finite_data_is_refused_before_training(small_dataset, tmp_path, key
 
 
 def test_a_non_finite_loss_stops_training_and_keeps_the_last_finite_checkpoint(small_dataset, tmp_path, monkeypatch):
-    tr = make_trainer(small_dataset, tmp_path / "run", steps=9)  # latest.pt at the epoch ends: steps 3, 6, 9
+    tr = make_trainer(small_dataset, tmp_path / "run", steps=9, save_every=3)  # latest.pt at steps 3, 6, 9
     real = Trainer.model_loss
 
     def nan_from_the_fifth_update(self, batch, noise):
@@ -154,14 +154,14 @@ class KilledAfterStep4(Trainer):
 
 
 def test_resume_after_a_kill_logs_like_an_uninterrupted_run(small_dataset, tmp_path):
-    make_trainer(small_dataset, tmp_path / "full", steps=5).train(progress=False)
-    with pytest.raises(Killed):
-        make_trainer(small_dataset, tmp_path / "killed", steps=5, trainer_class=KilledAfterStep4).train(progress=False)
+    make_trainer(small_dataset, tmp_path / "full", steps=5, save_every=3).train(progress=False)
+    with pytest.raises(Killed):  # latest.pt at step 3, killed after step 4
+        make_trainer(small_dataset, tmp_path / "killed", steps=5, save_every=3, trainer_class=KilledAfterStep4).train(progress=False)
     with open(tmp_path / "killed" / "metrics.jsonl", "a") as fh:
         fh.write('{"step": 5, "epoch": 1, "train/lo')  # and half a line, cut by the kill
     logged = [json.loads(line)["step"] for line in open(tmp_path / "killed" / "metrics.jsonl").readlines()[:-1]]
     assert logged == [1, 2, 3, 4] and load_checkpoint(tmp_path / "killed" / "latest.pt")["state"]["step"] == 3
-    resumed = make_trainer(small_dataset, tmp_path / "killed", steps=5)
+    resumed = make_trainer(small_dataset, tmp_path / "killed", steps=5, save_every=3)
     resumed.load(tmp_path / "killed" / "latest.pt")
     resumed.train(progress=False)
 
@@ -205,7 +205,7 @@ def test_training_names_a_corrupt_chunk(small_dataset, tmp_path):
 
 def test_a_full_disk_while_saving_keeps_the_previous_checkpoint(small_dataset, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    args = ["train/run.py", "--data", str(small_dataset), *TINY, "--out", str(out)]
+    args = ["train/run.py", "--data", str(small_dataset), *TINY, "--save-every", "3", "--out", str(out)]  # latest.pt at 3, 6
     monkeypatch.setattr(sys, "argv", [*args, "--steps", "3"])
     with pytest.raises(SystemExit) as e:
         run_main(train_run.main)

@@ -60,10 +60,10 @@ def test_frame_sharing_gives_the_per_window_gradient(small_dataset):
 @pytest.mark.parametrize("policy", ["stamp", "flowpolicy", "dp3"])
 def test_loss_decreases(small_dataset, tmp_path, policy):
     model = {"cfm_delta_t": 0.1} if policy != "dp3" else {}
-    tr = trainer(small_dataset, tmp_path / policy, policy=policy, steps=150, lr=2e-3, model=model)
+    tr = trainer(small_dataset, tmp_path / policy, policy=policy, steps=100, lr=2e-3, model=model)
     tr.train(progress=False)
     losses = [json.loads(line)["train/loss"] for line in open(tmp_path / policy / "metrics.jsonl") if "train/loss" in line]
-    # measured on one reach demo: last/first = 0.40 (stamp), 0.43 (flowpolicy)
+    # measured on one reach demo: last/first = 0.51 (stamp), 0.57 (flowpolicy), 0.13 (dp3); at 150 steps 0.42, 0.45, 0.02
     assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:20])
 
 
