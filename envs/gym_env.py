@@ -1,7 +1,8 @@
 """One `PointCloudEnv` as a gymnasium env: what each worker process of `envs.worker_pool` runs.
 
-Its own module, without torch: a spawned worker imports only this (and its suite), not the pool's torch side,
-which costs ~2 s of every worker's start (measured: `python -c "import torch"`).
+Its own module, without torch: a spawned worker imports this and its suite, not the pool's torch side (torch
+takes ~2 s to import here). Spawn also re-runs the imports of the parent's main module, so workers of
+`train/eval.py` still load torch; those of the test suite, or of a main module without torch, do not.
 """
 
 from __future__ import annotations

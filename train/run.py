@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader worker processes")
     p.add_argument("--save-every", type=positive_int, default=1000,
                    help="steps between latest.pt writes (also written at every evaluation and at the end)")
+    p.add_argument("--save-minutes", type=non_negative_float, default=10.0,
+                   help="also write latest.pt at the first epoch end this many minutes after the last write (0: every epoch end)")
     p.add_argument("--eval-every", type=non_negative_int, default=200, help="epochs between evaluations (0: only at the end)")
     p.add_argument("--wandb", action="store_true", help="also log the scalars to Weights & Biases (pip install 'stamp-ms[wandb]'; "
                    "WANDB_MODE=offline logs without an account)")
@@ -175,7 +177,7 @@ def main() -> int:
         raise StampError(f"--grad-clip must be > 0, got {args.grad_clip} (leave it out for no clipping)")
     tcfg = TrainConfig(data=str(args.data), out=str(args.out), epochs=args.epochs, steps=args.steps, batch_size=args.batch_size,
                        stretch=args.stretch, lr=args.lr, warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, bf16=args.bf16,
-                       seed=args.seed, device=args.device, num_workers=args.workers, save_every=args.save_every,
+                       seed=args.seed, device=args.device, num_workers=args.workers, save_every=args.save_every, save_minutes=args.save_minutes,
                        eval_every=args.eval_every, wandb_project=args.wandb_project if args.wandb else None)
     if int(os.environ.get("RANK", 0)) == 0:  # one writer per --out: a second training into it refuses at once
         with exclusive_output(args.out, "a training run"):

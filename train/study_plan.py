@@ -56,7 +56,7 @@ class StageKind:
 STAGE_KINDS = {
     "collect": StageKind("datagen.collect", frozenset({"suite", "task", "out", "list-tasks"}), frozenset({"workers"}), "workers"),
     "train": StageKind("train.run", frozenset({"data", "policy", "seed", "out", "resume", "final-episodes", "device"}),
-                       frozenset({"device", "rollout_envs", "workers", "save_every", "wandb", "wandb_project", "video_episodes"}),
+                       frozenset({"device", "rollout_envs", "workers", "save_every", "save_minutes", "wandb", "wandb_project", "video_episodes"}),
                        "rollout-envs"),
     "eval": StageKind("train.eval", frozenset({"ckpt", "seed", "json", "device"}),
                       frozenset({"device", "num_envs", "quiet", "video", "video_episodes"}), "num-envs"),

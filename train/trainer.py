@@ -61,10 +61,12 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     num_workers: int = 0
-    # steps between latest.pt writes (also written at every evaluation and at the end). Not at every epoch end: a
-    # paper-size checkpoint is ~3 GB, a tiny one 42 MB, and an epoch of a small dataset a few steps (resume is exact
-    # from any step, an epoch's middle included)
+    # latest.pt: every save_every steps, at every evaluation, at the end, and at the first epoch end once save_minutes
+    # have passed since the last write (0: every epoch end). Not at every epoch end by default: a paper-size checkpoint
+    # is ~4 GB (255M parameters x 4 copies x 4 B), a tiny one 40-70 MB, and an epoch of a small dataset a few steps.
+    # A resume is exact from any step, an epoch's middle included.
     save_every: int = 1000
+    save_minutes: float = 10.0
     eval_every: int = 200  # epochs between evaluations
     log_every: int = 10  # steps between scalar logs
     wandb_project: str | None = None  # mirror the scalars to this W&B project; None: no W&B (never imported)
@@ -159,6 +161,7 @@ class Trainer:
         self._writer = None
         self._wandb = None  # train.wandb_run.WandbRun, opened at the first log line when tcfg.wandb_project is set
         self._saved: dict[str, int] = {}  # checkpoint name -> the step it holds on disk (known to this process)
+        self._last_save = time.monotonic()  # of latest.pt, for save_minutes
         self._purge_step: int | None = None  # set on resume: TensorBoard hides events from there on
 
     def _num_points(self, pcfg: PolicyConfig, stored: int) -> int:
@@ -202,6 +205,8 @@ class Trainer:
         except OSError as e:
             raise StampError(self._unsaved(path, e)) from e
         self._saved[name] = self.state.step
+        if name == "latest.pt":
+            self._last_save = time.monotonic()
         return path
 
     def _unsaved(self, path: Path, e: OSError) -> str:
@@ -266,6 +271,14 @@ class Trainer:
         if keep != lines:
             write_text_atomic(log, "".join(keep))
 
+    def _drop_old_log(self) -> None:
+        """A run from step 0 into a folder whose earlier run was killed before its first latest.pt: that run's log
+        lines go (TensorBoard hides its events), so that no step is logged twice."""
+        log = self.out / "metrics.jsonl"
+        if log.is_file() and log.stat().st_size:
+            log.unlink()
+        self._purge_step = 1
+
     # ---- logging --------------------------------------------------------
     def _log(self, scalars: dict[str, float]) -> None:
         if self.rank != 0:
@@ -305,6 +318,8 @@ class Trainer:
         tcfg, st = self.tcfg, self.state
         end = min(self.total_steps, stop_at or self.total_steps)
         self.out.mkdir(parents=True, exist_ok=True)
+        if st.step == 0 and self.rank == 0:
+            self._drop_old_log()
         bar = tqdm(total=self.total_steps, initial=st.step, disable=not progress or self.rank != 0, dynamic_ncols=True, desc=self.pcfg.policy)
         t_log, n_log = time.perf_counter(), 0
         try:
@@ -370,6 +385,8 @@ class Trainer:
             self.evaluate()
             if self.rank == 0:
                 self.save("latest.pt")
+        elif self.rank == 0 and time.monotonic() - self._last_save >= 60 * self.tcfg.save_minutes:
+            self.save("latest.pt")
 
     def _finish(self) -> None:
         """The final evaluation (unless the last epoch just had it), the last checkpoint, the loggers closed."""

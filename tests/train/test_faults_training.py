@@ -154,14 +154,14 @@ class KilledAfterStep4(Trainer):
 
 
 def test_resume_after_a_kill_logs_like_an_uninterrupted_run(small_dataset, tmp_path):
-    make_trainer(small_dataset, tmp_path / "full", steps=5, save_every=3).train(progress=False)
-    with pytest.raises(Killed):  # latest.pt at step 3, killed after step 4
-        make_trainer(small_dataset, tmp_path / "killed", steps=5, save_every=3, trainer_class=KilledAfterStep4).train(progress=False)
+    make_trainer(small_dataset, tmp_path / "full", steps=5).train(progress=False)
+    with pytest.raises(Killed):  # latest.pt at the end of epoch 1 (step 3: save_minutes=0 saves at every epoch end)
+        make_trainer(small_dataset, tmp_path / "killed", steps=5, save_minutes=0, trainer_class=KilledAfterStep4).train(progress=False)
     with open(tmp_path / "killed" / "metrics.jsonl", "a") as fh:
         fh.write('{"step": 5, "epoch": 1, "train/lo')  # and half a line, cut by the kill
     logged = [json.loads(line)["step"] for line in open(tmp_path / "killed" / "metrics.jsonl").readlines()[:-1]]
     assert logged == [1, 2, 3, 4] and load_checkpoint(tmp_path / "killed" / "latest.pt")["state"]["step"] == 3
-    resumed = make_trainer(small_dataset, tmp_path / "killed", steps=5, save_every=3)
+    resumed = make_trainer(small_dataset, tmp_path / "killed", steps=5)
     resumed.load(tmp_path / "killed" / "latest.pt")
     resumed.train(progress=False)
 
@@ -174,6 +174,22 @@ def test_resume_after_a_kill_logs_like_an_uninterrupted_run(small_dataset, tmp_p
     assert lines("killed") == lines("full")  # losses included: the resumed log is the uninterrupted one
     tb = EventAccumulator(str(tmp_path / "killed" / "tb"))
     tb.Reload()  # TensorBoard hides the killed run's step 4 (purge_step), as a reader of tb/ sees it
+    assert [e.step for e in tb.Scalars("train/loss")] == [1, 2, 3, 4, 5]
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_again_with_a_clean_log(small_dataset, tmp_path):
+    """Killed before any latest.pt (the default saves at step 1000, at evaluations and at the end): the rerun starts
+    from step 0, and its log holds each step once, as an uninterrupted run's."""
+    make_trainer(small_dataset, tmp_path / "full", steps=5).train(progress=False)
+    with pytest.raises(Killed):
+        make_trainer(small_dataset, tmp_path / "killed", steps=5, trainer_class=KilledAfterStep4).train(progress=False)
+    assert not (tmp_path / "killed" / "latest.pt").exists()
+    make_trainer(small_dataset, tmp_path / "killed", steps=5).train(progress=False)
+    lines = lambda run: [{k: v for k, v in json.loads(line).items() if k != "train/samples_per_s"}
+                         for line in open(tmp_path / run / "metrics.jsonl")]
+    assert [m["step"] for m in lines("killed")] == [1, 2, 3, 4, 5] and lines("killed") == lines("full")
+    tb = EventAccumulator(str(tmp_path / "killed" / "tb"))
+    tb.Reload()
     assert [e.step for e in tb.Scalars("train/loss")] == [1, 2, 3, 4, 5]
 
 

@@ -90,15 +90,15 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
     full = trainer(small_dataset, tmp_path / "full", steps=12)
     full.train(progress=False)
     half = trainer(small_dataset, tmp_path / "half", steps=12)
-    half.train(progress=False, stop_at=6)  # as if killed after step 6
+    half.train(progress=False, stop_at=5)  # as if stopped after step 5: mid-epoch (3 steps each)
     resumed = trainer(small_dataset, tmp_path / "half", steps=12)
     resumed.load(tmp_path / "half" / "latest.pt")
-    assert resumed.state.step == 6
+    assert resumed.state.step == 5 and resumed.state.batch_in_epoch == 2
     resumed.train(progress=False)
     for (n, a), b in zip(full.policy.state_dict().items(), resumed.policy.state_dict().values(), strict=True):
         assert torch.equal(a, b), n
     losses = lambda p: [json.loads(x)["train/loss"] for x in open(p / "metrics.jsonl") if "train/loss" in x]
-    assert losses(tmp_path / "full")[6:] == losses(tmp_path / "half")[6:12]
+    assert losses(tmp_path / "full")[5:] == losses(tmp_path / "half")[5:12]
     # resuming with another model config is refused, naming the field
     with pytest.raises(StampError, match="use_gating: existing True vs requested False"):
         trainer(small_dataset, tmp_path / "other", steps=12, model={"use_gating": False}).load(tmp_path / "full" / "latest.pt")
