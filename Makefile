@@ -23,13 +23,15 @@ lint: setup
 # The whole suite (the README's test command); lint first, it takes a second. Two pytest-xdist workers, each test
 # file whole in one of them (its module fixtures built once), one compute thread per process (tests/conftest.py):
 # run one after the other, the tests keep 1 of the 2 cores busy on average (measured: 98 % CPU over 48 min).
+# pytest runs on tcmalloc, as every training does (stamp_ms/cpu_allocator.py).
 TEST_WORKERS ?= 2
+ON_TCMALLOC := $(PY) -m stamp_ms.cpu_allocator
 test: setup lint
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=20 tests
+	$(ON_TCMALLOC) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=20 tests
 
 # The edit loop: everything not marked slow.
 test-fast: setup
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow" --durations=10 tests
+	$(ON_TCMALLOC) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow" --durations=10 tests
 
 # The whole pipeline on 2 CPU cores in about 10 minutes: collect, train a tiny STAMP (Δt = 0.1 learns in
 # 500 CPU steps where the spec's 0.01 does not), evaluate 20 episodes in 2 worker processes, write the report.

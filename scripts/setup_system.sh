@@ -1,18 +1,19 @@
 #!/usr/bin/env bash
-# System packages for offscreen rendering (idempotent; run as root or with sudo).
+# System packages: offscreen rendering and a faster malloc (idempotent; run as root or with sudo).
 #  - MuJoCo (MetaWorld, Adroit) renders with EGL on Mesa: libegl1, libegl-mesa0, libgl1-mesa-dri.
 #  - Open3D needs libusb-1.0-0 at import time.
 #  - SAPIEN (ManiSkill) renders on the CPU only with Mesa lavapipe >= 24.3, which on
 #    Debian 12 comes from bookworm-backports (Debian 12's own 22.3 fails with
 #    "failed to find a rendering device").
 #  - ffmpeg is used by imageio for MP4 rollout videos (imageio-ffmpeg ships one too).
+#  - libtcmalloc-minimal4: training runs on tcmalloc, 2.5x faster on a CPU than on glibc malloc (stamp_ms/cpu_allocator.py).
 set -euo pipefail
 
 SUDO=""
 if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
 
 need=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 libgomp1; do
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 libgomp1 libtcmalloc-minimal4; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 

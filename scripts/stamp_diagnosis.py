@@ -12,18 +12,12 @@ doc's markers; --figures writes the learning curves (PNG).
 
 from __future__ import annotations
 
-import argparse
-import math
 import statistics
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from stamp_ms.atomic_files import write_text_atomic
-from stamp_ms.doc_blocks import fill_block
-from stamp_ms.source_version import stage_commits
-from train.study_plan import StudyConfig, load_study, run_dir
-from train.study_stages import read_json
+from train.study_plan import StudyConfig
+from train.study_rules import Run, complete, paired_gap, plot_held_out_curves, pooled, rule_report_main, success_drop
 
 LADDER = ["r00-flowpolicy", "r01-stamp-path", "r02-teacher", "r03-condition", "r04-horizon", "r05-history", "r06-points",
           "r07-time", "r08-pyramid", "r09-gates", "r10-prior", "r11-inpaint"]
@@ -35,61 +29,6 @@ TIMES = {"t-online-dt0.1": "absolute", "time-window": "window", "time-none": "no
 TODAY_TIME = "t-online-dt0.1"
 RELATIVE_MSE_DROP = 0.10  # a held-out MSE rise counts only beyond 2 se and 10 % of the rung before
 START, END = "<!-- diagnosis tables: scripts/stamp_diagnosis.py -->", "<!-- end diagnosis tables -->"
-
-
-@dataclass
-class Run:
-    variant: str
-    task: str
-    seed: int
-    curve: list[tuple[int, float]] = field(default_factory=list)  # (step, held-out MSE)
-    successes: int | None = None
-    episodes: int = 0
-
-    @property
-    def mse(self) -> float | None:
-        return self.curve[-1][1] if self.curve else None
-
-    @property
-    def complete(self) -> bool:
-        return self.mse is not None and self.successes is not None
-
-
-def read_runs(out: Path, cfg: StudyConfig) -> dict[str, list[Run]]:
-    runs: dict[str, list[Run]] = {v: [] for v in cfg.policies}
-    for suite, task in cfg.tasks:
-        for variant in cfg.policies:
-            for seed in cfg.seeds:
-                folder = out / run_dir(suite, task, variant, seed)
-                r = Run(variant, task, seed)
-                r.curve = [(h["step"], h["val_action_mse"]) for h in read_json(folder / "results.json").get("held_out", [])]
-                ev = read_json(folder / "eval.json")
-                if ev.get("complete"):
-                    r.successes, r.episodes = ev["successes"], ev["episodes"]
-                runs[variant].append(r)
-    return runs
-
-
-def complete(runs: list[Run]) -> bool:
-    return bool(runs) and all(r.complete for r in runs)
-
-
-def pooled(runs: list[Run]) -> tuple[int, int]:
-    return sum(r.successes or 0 for r in runs if r.complete), sum(r.episodes for r in runs if r.complete)
-
-
-def success_drop(a: tuple[int, int], b: tuple[int, int]) -> bool:
-    """b's pooled success rate is below a's by more than two standard errors of the difference of two rates."""
-    (ka, na), (kb, nb) = a, b
-    pa, pb = ka / na, kb / nb
-    return pb < pa - 2 * math.sqrt(pa * (1 - pa) / na + pb * (1 - pb) / nb)
-
-
-def paired_gap(a: list[Run], b: list[Run]) -> tuple[float, float]:
-    """Mean and standard error over (task, seed) of MSE(b) - MSE(a): the same task and seed share demos and noise."""
-    by_key = {(r.task, r.seed): r.mse for r in a}
-    gaps = [r.mse - by_key[(r.task, r.seed)] for r in b]
-    return statistics.fmean(gaps), statistics.stdev(gaps) / math.sqrt(len(gaps)) if len(gaps) > 1 else math.inf
 
 
 def mse_drop(a: list[Run], b: list[Run]) -> bool:
@@ -187,60 +126,11 @@ def tables(runs: dict[str, list[Run]], cfg: StudyConfig, commit: str) -> str:
     return "\n".join(lines)
 
 
-def plot_curves(runs: dict[str, list[Run]], cfg: StudyConfig, path: Path, variants: list[str], title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tasks = [t for _, t in cfg.tasks]
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        for v in variants:
-            curves = [r.curve for r in runs.get(v, []) if r.task == task and r.curve]
-            if not curves:
-                continue
-            steps = [s for s, _ in curves[0]]
-            mean = [statistics.fmean(c[i][1] for c in curves if len(c) > i) for i in range(len(steps))]
-            ax.plot(steps, mean, marker="o", ms=3, label=v)
-        ax.set(title=task, xlabel="optimiser step", ylabel="held-out action MSE (mean over seeds)", yscale="log")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("out", type=Path, help="the study's folder (train/study.py run ... --out)")
-    p.add_argument("--markdown", type=Path, help="replace the tables between the markers of this doc")
-    p.add_argument("--figures", type=Path, help="write ladder.png and teacher.png here")
-    args = p.parse_args()
-    study_file = args.out / "study.toml"
-    if not study_file.is_file():
-        print(f"error: {args.out} holds no study.toml: give the --out folder of train/study.py run", file=sys.stderr)
-        return 2
-    cfg = load_study(study_file)
-    runs = read_runs(args.out, cfg)
-    text = tables(runs, cfg, ", ".join(stage_commits(args.out)) or "none finished")
-    print(text)
-    if args.figures:
-        plot_curves(runs, cfg, args.figures / "ladder.png", LADDER, "STAMP diagnosis: the ladder from FlowPolicy (r00) to STAMP (r11)")
-        plot_curves(runs, cfg, args.figures / "teacher.png", list(TEACHERS) + list(TIMES)[1:], "STAMP: teacher, Δt and time index")
-        print(f"wrote {args.figures / 'ladder.png'}, {args.figures / 'teacher.png'}")
-    if args.markdown:
-        doc = fill_block(args.markdown.read_text(), START, END, text)
-        if doc is None:
-            print(f"error: {args.markdown} lacks the markers {START} ... {END}", file=sys.stderr)
-            return 2
-        write_text_atomic(args.markdown, doc)
-        print(f"wrote {args.markdown}")
-    return 0
+def figures(runs: dict[str, list[Run]], cfg: StudyConfig, folder: Path) -> list[Path]:
+    plot_held_out_curves(runs, cfg, folder / "ladder.png", LADDER, "STAMP diagnosis: the ladder from FlowPolicy (r00) to STAMP (r11)")
+    plot_held_out_curves(runs, cfg, folder / "teacher.png", list(TEACHERS) + list(TIMES)[1:], "STAMP: teacher, Δt and time index")
+    return [folder / "ladder.png", folder / "teacher.png"]
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(rule_report_main(__doc__, tables, (START, END), figures))

@@ -25,6 +25,7 @@ import numpy as np
 from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
 from stamp_ms.cli import DefaultsHelpFormatter
 from stamp_ms.doc_blocks import fill_block
+from train.study_rules import success_drop
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,14 +98,6 @@ def successes(rows: list[dict], task: str, stretch: int) -> tuple[int, int]:
     return round(sum(r["success_rate"] * r["eval_episodes"] for r in rs)), sum(r["eval_episodes"] for r in rs)
 
 
-def success_within_noise(a: tuple[int, int], b: tuple[int, int]) -> bool:
-    """b's success rate is not below a's by more than two standard errors of the difference of two rates."""
-    (ka, na), (kb, nb) = a, b
-    pa, pb = ka / na, kb / nb
-    se = np.sqrt(pa * (1 - pa) / na + pb * (1 - pb) / nb)
-    return pb >= pa - 2 * se
-
-
 def table(rows: list[dict], args: argparse.Namespace) -> str:
     """One row per (task, stretch): means over seeds, and the paired gap to the first stretch (i.i.d. windows
     when it is 1). A stretch learns as well as that baseline when its MSE gap is at most two standard errors
@@ -125,7 +118,7 @@ def table(rows: list[dict], args: argparse.Namespace) -> str:
             ok, n = successes(rows, task, stretch)
             gap_cell, verdict = ("", "") if gap is None else (
                 f"{gap[0]:+.4f} ± {gap[1]:.4f} ({gap[2]} seeds)",
-                "yes" if gap[0] <= 2 * gap[1] and success_within_noise(successes(rows, task, base), (ok, n)) else "no")
+                "yes" if gap[0] <= 2 * gap[1] and not success_drop(successes(rows, task, base), (ok, n)) else "no")
             lines.append(f"| {task} | {stretch} | {len(rs)} | {mse.mean():.4f}{sd} | {gap_cell} | {verdict} | "
                          f"{ok / n:.2f} ({ok}/{n}) | {sum(r['windows_per_s'] for r in rs) / len(rs):.1f} | "
                          f"{sum(r['wall_s'] for r in rs) / len(rs):.0f} |")

@@ -18,6 +18,11 @@ evaluations) beside a large-sample number of the final EMA weights
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # first, before torch: the program restarts on tcmalloc (stamp_ms/cpu_allocator.py says why)
+    from stamp_ms.cpu_allocator import run_on_tcmalloc
+
+    run_on_tcmalloc()
+
 import argparse
 import json
 import os
