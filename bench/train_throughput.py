@@ -6,7 +6,8 @@ Each policy trains `--steps` optimiser steps (after 2 warm-up steps) on
 synthetic clouds shaped like the real data (N points, 200-step episodes),
 with frame sharing as train/run.py uses it, each policy in a fresh process.
 Reports samples/s, step time and peak memory (CUDA: max allocated; CPU: the
-process's peak resident set size).
+process's peak resident set size). It runs on tcmalloc as train/run.py does (STAMP_MALLOC=system
+measures glibc's malloc; stamp_ms/cpu_allocator.py).
 Target: STAMP's step time within 1.5x FlowPolicy's.
 """
 
@@ -25,6 +26,7 @@ import torch
 
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
+from stamp_ms.cpu_allocator import run_on_tcmalloc, tcmalloc_loaded
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.models import make_config
 from train.trainer import TrainConfig, Trainer
@@ -63,14 +65,15 @@ def measure(policy: str, args: argparse.Namespace, data: Path, out: Path) -> dic
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     dt = (time.perf_counter() - t0) / args.steps
     return {"policy": policy, "step_ms": 1e3 * dt, "samples_per_s": args.batch_size / dt, "peak_mem_mib": peak,
-            "params": sum(p.numel() for p in tr.policy.parameters()), "frames_per_window": pcfg.obs_horizon}
+            "params": sum(p.numel() for p in tr.policy.parameters()), "frames_per_window": pcfg.obs_horizon,
+            "malloc": "tcmalloc" if tcmalloc_loaded() else "system"}
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="small", help="model size")
     p.add_argument("--batch-size", type=positive_int, default=128, help="windows per batch")
-    p.add_argument("--stretch", type=positive_int, default=16, help="consecutive windows per stretch (frame sharing)")
+    p.add_argument("--stretch", type=positive_int, default=TrainConfig.stretch, help="consecutive windows per stretch (frame sharing)")
     p.add_argument("--steps", type=positive_int, default=10, help="timed optimiser steps")
     p.add_argument("--num-points", type=positive_int, default=1024, help="points per cloud")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -91,7 +94,8 @@ def main() -> int:
     by = {r["policy"]: r for r in rows}
     ratio = by["stamp"]["step_ms"] / by["flowpolicy"]["step_ms"]
     print(f"preset {args.preset}, batch {args.batch_size} windows (stretch {args.stretch}), N={args.num_points}, "
-          f"device {args.device}{', bf16' if args.bf16 else ''}, torch {torch.__version__}, {torch.get_num_threads()} threads")
+          f"device {args.device}{', bf16' if args.bf16 else ''}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"malloc {rows[0]['malloc']}")
     print(f"\n{'policy':<12}{'frames/win':>11}{'params':>12}{'step ms':>10}{'samples/s':>11}{'peak MiB':>10}")
     for r in rows:
         print(f"{r['policy']:<12}{r['frames_per_window']:>11}{r['params'] / 1e6:>11.2f}M{r['step_ms']:>10.1f}"
@@ -103,4 +107,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    run_on_tcmalloc()
     run_main(main)

@@ -252,9 +252,10 @@ class Trainer:
 
     def _drop_log_past(self, st: TrainState) -> None:
         """After a kill, metrics.jsonl may run past the checkpoint: keep what the checkpoint covers (train lines up to
-        its step, evaluations in its history), so that the resumed log is an uninterrupted run's with no step twice."""
+        its step, evaluations in its history), so that the resumed log is an uninterrupted run's with no step twice.
+        From step 0 that is nothing: the log of a run killed before its first latest.pt goes."""
         log = self.out / "metrics.jsonl"
-        if not log.exists():
+        if not log.is_file():  # none yet, or not a file of ours to rewrite (a test's link to /dev/full)
             return
         evaluated = {h["step"] for h in st.history}
         lines = log.read_text().splitlines(keepends=True)
@@ -270,14 +271,6 @@ class Trainer:
                 keep.append(line if line.endswith("\n") else line + "\n")
         if keep != lines:
             write_text_atomic(log, "".join(keep))
-
-    def _drop_old_log(self) -> None:
-        """A run from step 0 into a folder whose earlier run was killed before its first latest.pt: that run's log
-        lines go (TensorBoard hides its events), so that no step is logged twice."""
-        log = self.out / "metrics.jsonl"
-        if log.is_file() and log.stat().st_size:
-            log.unlink()
-        self._purge_step = 1
 
     # ---- logging --------------------------------------------------------
     def _log(self, scalars: dict[str, float]) -> None:
@@ -319,7 +312,8 @@ class Trainer:
         end = min(self.total_steps, stop_at or self.total_steps)
         self.out.mkdir(parents=True, exist_ok=True)
         if st.step == 0 and self.rank == 0:
-            self._drop_old_log()
+            self._drop_log_past(st)
+            self._purge_step = 1  # TensorBoard hides the killed run's events too
         bar = tqdm(total=self.total_steps, initial=st.step, disable=not progress or self.rank != 0, dynamic_ncols=True, desc=self.pcfg.policy)
         t_log, n_log = time.perf_counter(), 0
         try:
