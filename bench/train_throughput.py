@@ -13,6 +13,11 @@ Target: STAMP's step time within 1.5x FlowPolicy's.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # first, before torch: the bench restarts on tcmalloc as a training does
+    from stamp_ms.cpu_allocator import run_on_tcmalloc
+
+    run_on_tcmalloc()
+
 import argparse
 import resource
 import tempfile
@@ -26,7 +31,7 @@ import torch
 
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
-from stamp_ms.cpu_allocator import run_on_tcmalloc, tcmalloc_loaded
+from stamp_ms.cpu_allocator import tcmalloc_loaded
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.models import make_config
 from train.trainer import TrainConfig, Trainer
@@ -107,5 +112,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    run_on_tcmalloc()
     run_main(main)

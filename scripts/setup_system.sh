@@ -6,16 +6,20 @@
 #    Debian 12 comes from bookworm-backports (Debian 12's own 22.3 fails with
 #    "failed to find a rendering device").
 #  - ffmpeg is used by imageio for MP4 rollout videos (imageio-ffmpeg ships one too).
-#  - libtcmalloc-minimal4: training runs on tcmalloc, 2.5x faster on a CPU than on glibc malloc (stamp_ms/cpu_allocator.py).
+#  - libtcmalloc-minimal4: training runs on tcmalloc, 2.3x faster a CPU step than on glibc's malloc (stamp_ms/cpu_allocator.py).
 set -euo pipefail
 
 SUDO=""
 if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
 
 need=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 libgomp1 libtcmalloc-minimal4; do
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 libgomp1; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
+# Debian 13 and Ubuntu 24.04 call it libtcmalloc-minimal4t64
+if ! dpkg -s libtcmalloc-minimal4 >/dev/null 2>&1 && ! dpkg -s libtcmalloc-minimal4t64 >/dev/null 2>&1; then
+  if apt-cache show libtcmalloc-minimal4t64 >/dev/null 2>&1; then need+=(libtcmalloc-minimal4t64); else need+=(libtcmalloc-minimal4); fi
+fi
 
 lavapipe_ok() {
   local v

@@ -17,7 +17,17 @@ import sys
 from pathlib import Path
 
 from train.study_plan import StudyConfig
-from train.study_rules import Run, complete, paired_gap, plot_held_out_curves, pooled, rule_report_main, success_drop
+from train.study_rules import (
+    Run,
+    Runs,
+    complete,
+    mean_sd,
+    paired_gap,
+    plot_held_out_curves,
+    pooled,
+    rule_report_main,
+    success_drop,
+)
 
 LADDER = ["r00-flowpolicy", "r01-stamp-path", "r02-teacher", "r03-condition", "r04-horizon", "r05-history", "r06-points",
           "r07-time", "r08-pyramid", "r09-gates", "r10-prior", "r11-inpaint"]
@@ -28,6 +38,7 @@ TODAY_TEACHER = "t-evalema-dt0.01"  # STAMP's default before the study: the eval
 TIMES = {"t-online-dt0.1": "absolute", "time-window": "window", "time-none": "none"}
 TODAY_TIME = "t-online-dt0.1"
 RELATIVE_MSE_DROP = 0.10  # a held-out MSE rise counts only beyond 2 se and 10 % of the rung before
+VOID = "void: r01 does not reproduce r00 (rule 0)"
 START, END = "<!-- diagnosis tables: scripts/stamp_diagnosis.py -->", "<!-- end diagnosis tables -->"
 
 
@@ -36,7 +47,7 @@ def mse_drop(a: list[Run], b: list[Run]) -> bool:
     return gap > 2 * se and gap > RELATIVE_MSE_DROP * statistics.fmean(r.mse for r in a)
 
 
-def shared_code_check(runs: dict[str, list[Run]]) -> str:
+def shared_code_check(runs: Runs) -> str:
     """r01 (FlowPolicy written out on the stamp policy) must give r00's numbers: the same MSE curve and successes."""
     a, b = runs.get("r00-flowpolicy", []), runs.get("r01-stamp-path", [])
     if not (complete(a) and complete(b)):
@@ -46,7 +57,7 @@ def shared_code_check(runs: dict[str, list[Run]]) -> str:
     return "reproduced" if same else "DIFFERS: the stamp code path does not reproduce FlowPolicy; no other verdict holds"
 
 
-def ladder_verdicts(runs: dict[str, list[Run]]) -> list[tuple[str, str]]:
+def ladder_verdicts(runs: Runs) -> list[tuple[str, str]]:
     """Per rung from r02 on: 'drops' (success or MSE, against the rung before), 'same', or 'pending'."""
     out = []
     for before, rung in zip(LADDER[1:], LADDER[2:]):
@@ -59,7 +70,7 @@ def ladder_verdicts(runs: dict[str, list[Run]]) -> list[tuple[str, str]]:
     return out
 
 
-def winner(runs: dict[str, list[Run]], candidates: list[str], today: str) -> tuple[str, str]:
+def winner(runs: Runs, candidates: list[str], today: str) -> tuple[str, str]:
     """(the chosen candidate, why): the tie set is every candidate whose pooled success is not below the best one's by
     more than 2 se; the winner is the tie set's lowest mean held-out MSE; today's default stays if it is in the tie
     set and its paired MSE gap to the winner is within 2 se."""
@@ -81,7 +92,7 @@ def cell(runs: list[Run]) -> tuple[str, str, str]:
         return "not run", "", ""
     mse = [r.mse for r in done]
     k, n = pooled(done)
-    return (f"{statistics.fmean(mse):.4f}" + (f" ± {statistics.stdev(mse):.4f}" if len(mse) > 1 else ""),
+    return (mean_sd(mse, 4),
             f"{k}/{n} ({100 * k / n:.0f} %)", f"{len(done)} of {len(runs)}")
 
 
@@ -93,17 +104,19 @@ def per_task(runs: list[Run], tasks: list[str]) -> str:
     return " · ".join(parts)
 
 
-def tables(runs: dict[str, list[Run]], cfg: StudyConfig, commit: str) -> str:
+def tables(runs: Runs, cfg: StudyConfig, commit: str) -> str:
     tasks = [t for _, t in cfg.tasks]
     verdicts = dict(ladder_verdicts(runs))
+    shared = shared_code_check(runs)
+    void = shared.startswith("DIFFERS")  # rule 0: no other verdict holds
     lines = [f"Code the finished stages ran at: {commit}. Per variant: {len(tasks)} tasks × {len(cfg.seeds)} seeds; MSE is the "
              "final held-out action MSE (mean ± sd over runs), success the final EMA weights' pooled episodes.", "",
-             f"**Shared code (r01 = r00):** {shared_code_check(runs)}", "",
+             f"**Shared code (r01 = r00):** {shared}", "",
              f"| rung | held-out MSE | success | per task ({', '.join(tasks)}) | runs | against the rung before |",
              "| --- | --- | --- | --- | --- | --- |"]
     for rung in LADDER:
         mse, succ, n = cell(runs.get(rung, []))
-        lines.append(f"| {rung} | {mse} | {succ} | {per_task(runs.get(rung, []), tasks)} | {n} | {verdicts.get(rung, '')} |")
+        lines.append(f"| {rung} | {mse} | {succ} | {per_task(runs.get(rung, []), tasks)} | {n} | {'void' if void else verdicts.get(rung, '')} |")
     order = ladder_verdicts(runs)
     first = next((i for i, (_, v) in enumerate(order) if v.startswith("drops")), None)
     pending_before = any(v == "pending" for _, v in order[:first])  # all rungs when none drops
@@ -111,7 +124,7 @@ def tables(runs: dict[str, list[Run]], cfg: StudyConfig, commit: str) -> str:
         found = "none yet (rungs pending)" if pending_before else "none"
     else:
         found = order[first][0] + (" so far: a rung before it is pending" if pending_before else "")
-    lines += ["", f"**First rung that drops:** {found}"]
+    lines += ["", f"**First rung that drops:** {VOID if void else found}"]
     for title, grid, today, label in (("Teacher and Δt (STAMP r11 otherwise)", TEACHERS, TODAY_TEACHER, lambda v: "%s, Δt %g" % TEACHERS[v]),
                                       ("Time index (online teacher, Δt 0.1)", TIMES, TODAY_TIME, lambda v: TIMES[v])):
         choice, why = winner(runs, list(grid), today)
@@ -119,14 +132,15 @@ def tables(runs: dict[str, list[Run]], cfg: StudyConfig, commit: str) -> str:
         for v in grid:
             mse, succ, n = cell(runs.get(v, []))
             lines.append(f"| {v}{' (today)' if v == today else ''} | {label(v)} | {mse} | {succ} | {per_task(runs.get(v, []), tasks)} | {n} |")
-        lines += ["", f"**Rule's choice:** {choice if choice == 'pending' else label(choice)} ({why})"]
+        chosen = VOID if void else f"{choice if choice == 'pending' else label(choice)} ({why})"
+        lines += ["", f"**Rule's choice:** {chosen}"]
     inpaint = verdicts.get("r11-inpaint", "pending")
-    lines += ["", f"**Inpainting:** r11 against r10 {inpaint}: "
-              + ("pending" if inpaint == "pending" else "the default becomes 0" if inpaint.startswith("drops") else "the default 0.25 stays")]
+    lines += ["", "**Inpainting:** " + (VOID if void else f"r11 against r10 {inpaint}: " + (
+        "pending" if inpaint == "pending" else "the default becomes 0" if inpaint.startswith("drops") else "the default 0.25 stays"))]
     return "\n".join(lines)
 
 
-def figures(runs: dict[str, list[Run]], cfg: StudyConfig, folder: Path) -> list[Path]:
+def figures(runs: Runs, cfg: StudyConfig, folder: Path) -> list[Path]:
     plot_held_out_curves(runs, cfg, folder / "ladder.png", LADDER, "STAMP diagnosis: the ladder from FlowPolicy (r00) to STAMP (r11)")
     plot_held_out_curves(runs, cfg, folder / "teacher.png", list(TEACHERS) + list(TIMES)[1:], "STAMP: teacher, Δt and time index")
     return [folder / "ladder.png", folder / "teacher.png"]

@@ -9,28 +9,45 @@ faults with glibc, 1.42 s and 0.57 M with tcmalloc, and the weights, EMA and opt
 epoch. The allocator changes speed, not numbers; it costs memory (peak RSS 1.9 -> 2.6 GB).
 
 The allocator must be chosen before the process starts, so `run_on_tcmalloc` starts the program again, once, with
-libtcmalloc preloaded (`scripts/setup_system.sh` installs Debian's libtcmalloc-minimal4). Nothing happens where the
-library is missing, where it is already preloaded, or with STAMP_MALLOC=system. The re-exec keeps the process id, so
-torchrun and the study runner keep watching the same process.
+libtcmalloc preloaded (`scripts/setup_system.sh` installs Debian's libtcmalloc-minimal4). The re-exec keeps the process
+id, so torchrun and the study runner keep watching the same process, and the processes it starts (rollout workers,
+ffmpeg) inherit the preload. Nothing happens with STAMP_MALLOC=system, where another malloc is already preloaded, where
+the program runs inside a host (IPython's %run, runpy), or a second time; where the library is missing it says so once.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+import sysconfig
 from pathlib import Path
 
-SWITCH = "STAMP_MALLOC"  # "system": keep glibc's malloc
+SWITCH = "STAMP_MALLOC"  # tcmalloc (the default) or system: keep glibc's malloc
+CHOICES = ("tcmalloc", "system")
+RESTARTED = "STAMP_MALLOC_RESTARTED"  # set in the restarted environment: never restart twice, even if the loader dropped the preload
+MALLOCS = ("tcmalloc", "jemalloc", "mimalloc", "hoard")  # a preload naming one of these is the user's choice of malloc
 LIBRARIES = ("libtcmalloc_minimal.so.4", "libtcmalloc.so.4")
-FOLDERS = ("/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib")
+
+
+def malloc_choice() -> str:
+    """STAMP_MALLOC's value; anything but tcmalloc or system is refused, not read as the default."""
+    choice = os.environ.get(SWITCH, "tcmalloc")
+    if choice not in CHOICES:
+        sys.exit(f"error: {SWITCH}={choice!r}: use {SWITCH}=tcmalloc (the default) or {SWITCH}=system (glibc's malloc)")
+    return choice
 
 
 def tcmalloc_library() -> str | None:
-    """The path of a tcmalloc shared library on this machine, or None."""
-    for folder in FOLDERS:
+    """The path of a tcmalloc shared library on this Linux machine (its own architecture's folder first), or None."""
+    if not sys.platform.startswith("linux"):
+        return None
+    multiarch = sysconfig.get_config_var("MULTIARCH")
+    folders = [Path(sys.base_prefix) / "lib", *([Path("/usr/lib") / multiarch] if multiarch else []),
+               Path("/usr/lib64"), Path("/usr/lib"), Path("/usr/local/lib")]
+    for folder in folders:
         for name in LIBRARIES:
-            if (Path(folder) / name).is_file():
-                return str(Path(folder) / name)
+            if (folder / name).is_file():
+                return str(folder / name)
     return None
 
 
@@ -42,22 +59,50 @@ def tcmalloc_loaded() -> bool:
         return False
 
 
+def declined() -> bool:
+    """Whether to stay on this process's malloc: switched off, restarted before, or a malloc (tcmalloc too) preloaded."""
+    preload = os.environ.get("LD_PRELOAD", "")
+    return malloc_choice() == "system" or bool(os.environ.get(RESTARTED)) or any(m in preload for m in MALLOCS)
+
+
 def tcmalloc_environment() -> dict[str, str] | None:
-    """This process's environment with tcmalloc preloaded, or None: switched off, missing, or already preloaded."""
-    if os.environ.get(SWITCH, "tcmalloc") == "system" or "tcmalloc" in os.environ.get("LD_PRELOAD", ""):
+    """This process's environment with tcmalloc preloaded, or None where declined or the library is missing (which is
+    said on stderr)."""
+    if declined():
         return None  # a preload that failed is not retried: the loader has already said why on stderr
     lib = tcmalloc_library()
     if lib is None:
+        print("note: no libtcmalloc on this machine, so this runs on glibc's malloc, ~2.3x slower a CPU training step "
+              f"(stamp_ms/cpu_allocator.py). scripts/setup_system.sh installs it; {SWITCH}=system hides this note.",
+              file=sys.stderr)
         return None
-    return dict(os.environ, LD_PRELOAD=" ".join(filter(None, [lib, os.environ.get("LD_PRELOAD", "")])),
+    preload = os.environ.get("LD_PRELOAD", "")
+    return dict(os.environ, LD_PRELOAD=" ".join(filter(None, [lib, preload])), **{RESTARTED: "1"},
                 TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD=str(1 << 40))  # no "large alloc" line for every big tensor
 
 
+def started_for_this_program() -> bool:
+    """Whether the interpreter was started to run this program (`python [options] SCRIPT|-m MODULE|-c CODE ARGS`), so
+    that a restart repeats it, and not a host running it inside (IPython's %run, runpy), which a restart would replace."""
+    import __main__
+
+    head = sys.orig_argv[len(sys.orig_argv) - len(sys.argv)] if len(sys.orig_argv) > len(sys.argv) else None
+    if head is None or sys.orig_argv[len(sys.orig_argv) - len(sys.argv) + 1:] != sys.argv[1:]:
+        return False
+    if sys.argv[0] == "-c":
+        return True
+    spec = getattr(__main__, "__spec__", None)
+    if spec is not None and head == spec.name:  # python -m MODULE
+        return True
+    main_file = getattr(__main__, "__file__", None)
+    return main_file is not None and Path(head).resolve() == Path(main_file).resolve()
+
+
 def run_on_tcmalloc() -> None:
-    """Start this program again with tcmalloc preloaded, unless it is switched off, missing, or already preloaded.
-    Call it first thing in a program's main module, before torch is imported: the restart repeats what ran before."""
+    """Start this program again with tcmalloc preloaded, unless declined, missing, or run inside a host. Call it first
+    thing in a program's main module, before torch is imported: the restart repeats what ran before."""
     env = tcmalloc_environment()
-    if env is not None:
+    if env is not None and started_for_this_program():
         sys.stdout.flush()
         sys.stderr.flush()
         os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)

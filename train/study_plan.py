@@ -25,11 +25,10 @@ import importlib
 import io
 import json
 import shlex
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from envs.registry import SUITES, suite_class
 from stamp_ms.cli import paths_unchecked

@@ -48,9 +48,9 @@ class Run:
 Runs = dict[str, list[Run]]  # variant -> its runs
 
 
-def read_runs(out: Path, cfg: StudyConfig) -> dict[str, list[Run]]:
+def read_runs(out: Path, cfg: StudyConfig) -> Runs:
     """Every planned run of the study folder `out` by variant, finished or not (an unfinished one is incomplete)."""
-    runs: dict[str, list[Run]] = {v: [] for v in cfg.policies}
+    runs: Runs = {v: [] for v in cfg.policies}
     for suite, task in cfg.tasks:
         for variant in cfg.policies:
             for seed in cfg.seeds:
@@ -65,7 +65,14 @@ def read_runs(out: Path, cfg: StudyConfig) -> dict[str, list[Run]]:
 
 
 def complete(runs: list[Run]) -> bool:
+    """Every run planned for the variant has finished (and there are some): a rule may read it."""
     return bool(runs) and all(r.complete for r in runs)
+
+
+def mean_sd(values: list[float], digits: int) -> str:
+    """'mean ± sd' (sample sd; the mean alone for one value) as the reports print their cells."""
+    text = f"{statistics.fmean(values):.{digits}f}"
+    return text + (f" ± {statistics.stdev(values):.{digits}f}" if len(values) > 1 else "")
 
 
 def pooled(runs: list[Run]) -> tuple[int, int]:
@@ -87,7 +94,7 @@ def paired_gap(a: list[Run], b: list[Run]) -> tuple[float, float]:
     return statistics.fmean(gaps), statistics.stdev(gaps) / math.sqrt(len(gaps)) if len(gaps) > 1 else math.inf
 
 
-def plot_held_out_curves(runs: dict[str, list[Run]], cfg: StudyConfig, path: Path, variants: list[str], title: str) -> None:
+def plot_held_out_curves(runs: Runs, cfg: StudyConfig, path: Path, variants: list[str], title: str) -> None:
     """Per task, the mean over seeds of each variant's held-out MSE curve (log scale), one panel per task."""
     import matplotlib
 

@@ -1,6 +1,6 @@
 """The comparison's verdict (docs/results/stamp-comparison.md) on synthetic runs: below, above or within noise of each
-baseline by pooled successes, "pending" while a run is missing, and a row's STAMP that the study file does not
-list separately taken from the own-settings runs."""
+baseline by pooled successes, "pending" while a run is missing, the own row's headline, and the equal row's STAMP taken
+from the own-settings runs only where those train at Δt 0.1."""
 
 import importlib.util
 import json
@@ -8,6 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from stamp_ms.errors import StampError
 from tests.conftest import REPO
 from train.study_plan import Group, StudyConfig
 from train.study_rules import Run
@@ -19,8 +22,10 @@ spec.loader.exec_module(comp)
 TASKS, SEEDS = ["a", "b", "c", "d"], [0, 1]
 
 
-def cfg(policies: list[str]) -> StudyConfig:
-    return StudyConfig(name="c", groups=[Group("g", "metaworld", tuple(TASKS))], policies=policies, seeds=SEEDS)
+def cfg(policies: list[str], delta_t: float = 0.1) -> StudyConfig:
+    return StudyConfig(name="c", groups=[Group("g", "metaworld", tuple(TASKS))], policies=policies, seeds=SEEDS,
+                       train={"cfm-delta-t": delta_t}, variants={"stamp-equal": {"policy": "stamp", "cfm-delta-t": 0.1},
+                                                                 "flowpolicy-equal": {"policy": "flowpolicy", "cfm-delta-t": 0.1}})
 
 
 def variant(name: str, successes: int) -> list[Run]:
@@ -37,23 +42,43 @@ def test_below_above_and_within_noise_of_a_baseline():
     assert comp.verdict(stamp, missing) == "pending"
 
 
-def test_a_row_without_its_own_stamp_runs_reads_the_own_settings_ones():
-    both = cfg(["stamp", "flowpolicy", "dp3", "stamp-equal", "flowpolicy-equal"])
+def test_the_equal_row_reads_stamps_own_runs_only_at_delta_t_0_1():
+    both = cfg(["stamp", "flowpolicy", "dp3", "stamp-equal", "flowpolicy-equal"], delta_t=0.01)
     one = cfg(["stamp", "flowpolicy", "dp3", "flowpolicy-equal"])
-    row = list(comp.ROWS)[1]
-    assert comp.row_variants(row, both) == {"STAMP": "stamp-equal", "FlowPolicy": "flowpolicy-equal", "DP3": "dp3"}
-    assert comp.row_variants(row, one)["STAMP"] == "stamp"
+    assert comp.row_variants(comp.EQUAL, both) == {"STAMP": "stamp-equal", "FlowPolicy": "flowpolicy-equal", "DP3": "dp3"}
+    assert comp.row_variants(comp.EQUAL, one)["STAMP"] == "stamp"
+    with pytest.raises(StampError, match="no stamp-equal, but its stamp trains at Δt 0.01"):
+        comp.row_variants(comp.EQUAL, cfg(["stamp", "flowpolicy", "dp3", "flowpolicy-equal"], delta_t=0.01))
     runs = {"stamp": variant("stamp", 10), "flowpolicy": variant("flowpolicy", 16), "dp3": variant("dp3", 10),
             "flowpolicy-equal": variant("flowpolicy-equal", 4)}
     text = comp.tables(runs, one, "abc")
-    assert "**STAMP against FlowPolicy:** below · **STAMP against DP3:** within noise" in text
-    assert "**STAMP against FlowPolicy:** above · **STAMP against DP3:** within noise" in text
-    assert "| FlowPolicy (flowpolicy) | 80.0 ± 0.0 (128/160) | 80.0 ± 0.0 (32/40) |" in text
+    own, equal = text.split("### Equal settings")
+    assert "**STAMP against FlowPolicy:** below · **STAMP against DP3:** within noise" in own
+    assert "(own settings decide):** no: below one baseline" in own
+    assert "**STAMP against FlowPolicy:** above · **STAMP against DP3:** within noise" in equal
+    assert "it decides nothing" in equal and "own settings decide" not in equal
+    assert "| FlowPolicy (flowpolicy) | 80.0 ± 0.0 (128/160) | 80.0 ± 0.0 (32/40) |" in own
+    assert "| STAMP (stamp) | 0.1000 ± 0.0000 | 0.1000 ± 0.0000 | 0.1000 ± 0.0000 | 0.1000 ± 0.0000 |" in own  # MSE per task
+
+
+def test_a_missing_baseline_variant_is_pending_not_replaced():
+    runs = {"stamp": variant("stamp", 10), "flowpolicy": variant("flowpolicy", 10), "dp3": variant("dp3", 10)}
+    text = comp.tables(runs, cfg(["stamp", "flowpolicy", "dp3"]), "abc")
+    own, equal = text.split("### Equal settings")
+    assert "(own settings decide):** yes: below neither baseline" in own
+    assert "| FlowPolicy (flowpolicy-equal) | – |" in equal and "**STAMP against FlowPolicy:** pending" in equal
+
+
+def test_headline():
+    assert comp.headline(["below", "below"]) == "no: below both baselines"
+    assert comp.headline(["within noise", "pending"]) == "pending"
+    assert comp.headline(["above", "within noise"]) == "yes: below neither baseline"
 
 
 def test_the_script_reads_a_study_folder(tmp_path):
     (tmp_path / "study.toml").write_text('[study]\npolicies = ["stamp", "flowpolicy", "dp3"]\nseeds = [0, 1]\n'
-                                         '[[groups]]\nname = "g"\nsuite = "metaworld"\ntasks = ["dial-turn"]\n[collect]\nepisodes = 10\n')
+                                         '[[groups]]\nname = "g"\nsuite = "metaworld"\ntasks = ["dial-turn"]\n[collect]\nepisodes = 10\n'
+                                         '[train]\ncfm-delta-t = 0.1\n')
     for v, k in (("stamp", 12), ("flowpolicy", 3)):
         for seed, extra in ((0, 0), (1, 2)):
             run = tmp_path / "runs" / "metaworld" / "dial-turn" / v / f"seed{seed}"

@@ -40,6 +40,10 @@ def test_the_shared_code_check_needs_identical_numbers():
     assert diag.shared_code_check(runs) == "reproduced"
     runs["r01-stamp-path"] = variant("r01-stamp-path", 0.2 + 1e-4, 10)
     assert diag.shared_code_check(runs).startswith("DIFFERS")
+    runs["r07-time"] = variant("r07-time", 0.30, 10)  # a drop that would otherwise be named
+    text = diag.tables(runs, _cfg(), "abc")  # rule 0: no other verdict holds
+    assert "**First rung that drops:** void" in text and "r07-time" not in text.split("First rung")[1].split("\n")[0]
+    assert text.count("**Rule's choice:** void") == 2 and "**Inpainting:** void" in text
     runs["r01-stamp-path"][0].successes = None
     assert diag.shared_code_check(runs) == "pending"
 

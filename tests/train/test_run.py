@@ -1,6 +1,7 @@
 """train/run.py end to end with rollout evaluation: TensorBoard/metrics, best.pt, results.json, curve, video; its options."""
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -8,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from stamp_ms.cpu_allocator import RESTARTED, SWITCH
 from stamp_ms.errors import StampError
 from tests.conftest import REPO
 from train.run import build_parser, policy_config
@@ -17,10 +19,13 @@ pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leave
 
 
 def test_training_with_rollouts_writes_the_report(small_dataset, tmp_path):
+    """Started on glibc's malloc (as a user's shell starts it, not under `make test`'s tcmalloc), the training restarts
+    itself on tcmalloc and says so in results.json."""
     out = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", SWITCH, RESTARTED)}
     r = subprocess.run([str(a) for a in [sys.executable, "train/run.py", "--data", small_dataset, "--preset", "tiny", "--steps", 6, "--batch-size", 32,
                         "--eval-every", 1, "--rollout-episodes", 2, "--final-episodes", 3, "--rollout-envs", 2, "--out", out]],
-                       cwd=REPO, capture_output=True, text=True, timeout=900)
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     evals = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     rates = [m["eval/success_rate"] for m in evals if "eval/success_rate" in m]
@@ -31,7 +36,7 @@ def test_training_with_rollouts_writes_the_report(small_dataset, tmp_path):
     best = sorted(rates, reverse=True)[:5]
     assert paper["success_rate"] == sum(best) / len(best) and paper["episodes_per_evaluation"] == 2
     assert final["episodes"] == 3 and len(final["per_episode"]) == 3 and 0 <= final["success_rate"] <= 1
-    assert "step 6" in final["definition"] and res["steps"] == 6
+    assert "step 6" in final["definition"] and res["steps"] == 6 and res["malloc"] == "tcmalloc"
     assert len(final["videos"]) == 1 and (out / "videos").is_dir()
     assert (out / "learning_curve.png").stat().st_size > 1000 and (out / "best.pt").exists()
     assert list((out / "tb").iterdir())
