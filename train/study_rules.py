@@ -21,8 +21,8 @@ from typing import Callable
 from stamp_ms.atomic_files import write_text_atomic
 from stamp_ms.doc_blocks import fill_block
 from stamp_ms.source_version import stage_commits
-from train.study_plan import StudyConfig, load_study, run_dir
-from train.study_stages import read_json
+from train.study_plan import StudyConfig, load_study, plan_stages, run_dir
+from train.study_stages import read_json, record_path
 
 
 @dataclass
@@ -121,6 +121,23 @@ def plot_held_out_curves(runs: Runs, cfg: StudyConfig, path: Path, variants: lis
     plt.close(fig)
 
 
+def compute_spent(out: Path, cfg: StudyConfig) -> str:
+    """What the finished stages cost: CPU hours (each stage's wall time x the CPUs it held) per stage kind, from
+    done/<stage>.json. A stage's earlier failed attempts are not in its record and not counted."""
+    hours: dict[str, float] = {}
+    wall = 0.0
+    for stage in plan_stages(cfg, "cpu"):
+        rec = read_json(record_path(stage.id, out))
+        if "wall_s" in rec:
+            hours[stage.kind] = hours.get(stage.kind, 0.0) + rec["wall_s"] * stage.num_cpus / 3600
+            wall += rec["wall_s"]
+    if not hours:
+        return "Compute: no stage finished yet."
+    kinds = ", ".join(f"{kind} {h:.1f}" for kind, h in hours.items())
+    return (f"Compute: {sum(hours.values()):.1f} CPU hours over the finished stages ({kinds}); their wall times add up to "
+            f"{wall / 3600:.1f} h, and the study runs 2 stages at a time on this project's 2-core machine.")
+
+
 def rule_report_main(doc: str, tables: Callable[[Runs, StudyConfig, str], str], markers: tuple[str, str],
                      figures: Callable[[Runs, StudyConfig, Path], list[Path]]) -> int:
     """The command line of a rule's report script (`doc`: its docstring): print the tables of a study folder, put
@@ -137,7 +154,7 @@ def rule_report_main(doc: str, tables: Callable[[Runs, StudyConfig, str], str], 
         return 2
     cfg = load_study(study_file)
     runs = read_runs(args.out, cfg)
-    text = tables(runs, cfg, ", ".join(stage_commits(args.out)) or "none finished")
+    text = tables(runs, cfg, ", ".join(stage_commits(args.out)) or "none finished") + "\n\n" + compute_spent(args.out, cfg)
     print(text)
     if args.figures:
         print("wrote " + ", ".join(str(f) for f in figures(runs, cfg, args.figures)))
