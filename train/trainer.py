@@ -161,6 +161,7 @@ class Trainer:
         self._writer = None
         self._wandb = None  # train.wandb_run.WandbRun, opened at the first log line when tcfg.wandb_project is set
         self._saved: dict[str, int] = {}  # checkpoint name -> the step it holds on disk (known to this process)
+        self._held: dict[str, tuple[int, int, int, int]] = {}  # name -> (step, epoch, batch in epoch, evaluations) it holds
         self._last_save = time.monotonic()  # of latest.pt, for save_minutes
         self._purge_step: int | None = None  # set on resume: TensorBoard hides events from there on
 
@@ -197,14 +198,20 @@ class Trainer:
         }
 
     def save(self, name: str) -> Path:
-        """Write `name` atomically; a failed write (a full disk) is a StampError saying what the old file still holds."""
+        """Write `name` atomically; a failed write (a full disk) is a StampError saying what the old file still holds.
+        A file that already holds this very state is not written again (an epoch's end and the run's end, one step)."""
         path = self.out / name
+        st = self.state
+        held = (st.step, st.epoch, st.batch_in_epoch, len(st.history))
+        if self._held.get(name) == held and path.is_file():
+            return path
         try:
             self.out.mkdir(parents=True, exist_ok=True)
             write_checkpoint(self.checkpoint(), path)
         except OSError as e:
             raise StampError(self._unsaved(path, e)) from e
         self._saved[name] = self.state.step
+        self._held[name] = held
         if name == "latest.pt":
             self._last_save = time.monotonic()
         return path
