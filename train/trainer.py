@@ -36,6 +36,8 @@ from stamp_ms.errors import StampError
 from stamp_ms.learning_curve import plot_learning_curve
 from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
 from stamp_ms.models.consistency_fm import FlowNoise
+from stamp_ms.worker_lifetime import children_ignore_interrupts
+from train.stop_request import StopRequest
 
 # The training options that decide the batches and the optimiser's steps: a resume that changed one would not
 # continue the run (the step count and where logs and checkpoints go may change).
@@ -323,31 +325,40 @@ class Trainer:
             self._purge_step = 1  # TensorBoard hides the killed run's events too
         bar = tqdm(total=self.total_steps, initial=st.step, disable=not progress or self.rank != 0, dynamic_ncols=True, desc=self.pcfg.policy)
         t_log, n_log = time.perf_counter(), 0
+        stop = StopRequest(enabled=self.world == 1)  # Ctrl-C: stop after the step, latest.pt saved (train/stop_request.py)
         try:
-            while st.step < end:
-                self.batches.set_epoch(st.epoch, st.batch_in_epoch)
-                loader = DataLoader(self.dataset, batch_sampler=self.batches, collate_fn=collate_stretches,
-                                    num_workers=tcfg.num_workers, persistent_workers=False)
-                for batch in loader:
-                    logs, gnorm, windows = self._optimise(batch)
-                    st.step += 1
-                    st.batch_in_epoch += 1
-                    n_log += windows
-                    if st.step % tcfg.log_every == 0 or st.step == self.total_steps:
-                        rate = n_log / (time.perf_counter() - t_log)
-                        self._log({**{f"train/{k}": v for k, v in logs.items()}, "train/lr": self.sched.get_last_lr()[0],
-                                   "train/grad_norm": gnorm, "train/samples_per_s": rate})
-                        bar.set_postfix(loss=f"{logs['loss']:.4g}", sps=f"{rate:.0f}")
-                        t_log, n_log = time.perf_counter(), 0
-                    bar.update(1)
-                    if st.step % tcfg.save_every == 0 and self.rank == 0:
-                        self.save("latest.pt")
-                    if st.step >= end:
-                        break
-                if st.batch_in_epoch >= self.steps_per_epoch:
-                    self._end_epoch()
+            with stop:
+                while st.step < end and not stop.requested:
+                    self.batches.set_epoch(st.epoch, st.batch_in_epoch)
+                    loader = DataLoader(self.dataset, batch_sampler=self.batches, collate_fn=collate_stretches,
+                                        num_workers=tcfg.num_workers, persistent_workers=False)
+                    with children_ignore_interrupts():  # loader workers start here: Ctrl-C is this process's to handle
+                        batches = iter(loader)
+                    for batch in batches:
+                        logs, gnorm, windows = self._optimise(batch)
+                        st.step += 1
+                        st.batch_in_epoch += 1
+                        n_log += windows
+                        if st.step % tcfg.log_every == 0 or st.step == self.total_steps:
+                            rate = n_log / (time.perf_counter() - t_log)
+                            self._log({**{f"train/{k}": v for k, v in logs.items()}, "train/lr": self.sched.get_last_lr()[0],
+                                       "train/grad_norm": gnorm, "train/samples_per_s": rate})
+                            bar.set_postfix(loss=f"{logs['loss']:.4g}", sps=f"{rate:.0f}")
+                            t_log, n_log = time.perf_counter(), 0
+                        bar.update(1)
+                        if st.step % tcfg.save_every == 0 and self.rank == 0:
+                            self.save("latest.pt")
+                        if st.step >= end or stop.requested:
+                            break
+                    if st.batch_in_epoch >= self.steps_per_epoch and not stop.requested:
+                        self._end_epoch()
         finally:
             bar.close()
+        if stop.requested:
+            self.save("latest.pt")  # a resume ends the epoch (evaluation included) where it stopped
+            print(f"stopped at step {st.step} of {self.total_steps}: {self.out / 'latest.pt'} holds it; run {self._again()}",
+                  file=sys.stderr)
+            raise KeyboardInterrupt
         self._finish()
         return st
 
