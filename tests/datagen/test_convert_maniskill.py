@@ -1,4 +1,5 @@
-"""ManiSkill's trajectory format both ways: a motion-planning recording of ManiSkill's own imported, ours replayed by ManiSkill."""
+"""ManiSkill's trajectory format both ways: a motion-planning recording of ManiSkill's own imported, ours replayed by
+ManiSkill and read by its ManiSkillTrajectoryDataset."""
 
 import json
 import re
@@ -80,6 +81,17 @@ def test_export_replays_in_maniskill(maniskill_dataset, tmp_path):
             assert np.array_equal(traj["actions"][()], demo["actions"][()])
             assert np.array_equal(flat_env_states(traj, layout), np.vstack([demo["states"][()], demo["final_state"][()][None]]))
             assert int(np.argmax(traj["success"][()])) == demo.attrs["success_step"]  # ManiSkill's flags agree with ours
+    # ManiSkill's workflow for its learners: replay with observations, then its own dataset class reads the file
+    maniskill("mani_skill.trajectory.replay_trajectory", "--traj-path", tmp_path / "exported.h5", "--use-env-states",
+              "-b", "physx_cpu", "-o", "state", "--save-traj")
+    from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
+
+    (replayed,) = tmp_path.glob("exported.state.*.h5")
+    ds = ManiSkillTrajectoryDataset(str(replayed))
+    with h5py.File(ours, "r") as a:
+        actions = np.vstack([a[f"data/demo_{k}/actions"][()] for k in (0, 1)])
+    assert len(ds) == len(actions) and np.array_equal(np.asarray(ds.actions), actions)
+    assert np.asarray(ds[0]["obs"]).shape[-1] > 0 and bool(ds.success[-1])
     r = run_cli("convert", "--to", "maniskill", ours, "--out", stem)
     assert r.returncode == 2 and "left untouched" in r.stderr
 
