@@ -12,7 +12,7 @@ from datagen.collection import CollectConfig, PartsDir
 from envs.adroit_expert import DapgPolicy, weights_file, weights_location
 from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
-from tests.conftest import ADROIT_ARGS, assert_same_demos, kill_collection, run_cli
+from tests.conftest import ADROIT_ARGS, adroit_experts_or_skip, assert_same_demos, kill_collection, run_cli
 
 pytestmark = pytest.mark.slow  # trains or runs rollouts: `make test-fast` leaves it out
 
@@ -121,3 +121,23 @@ def test_a_folder_or_a_file_or_the_environment_variable_point_at_the_weights(tmp
     assert weights_file(str(tmp_path / "mine.npz"), "pen") == tmp_path / "mine.npz"
     monkeypatch.setenv("STAMP_ADROIT_EXPERTS", str(tmp_path))
     assert weights_location() == str(tmp_path.resolve()) and weights_location("other") == os.path.abspath("other")
+
+
+def test_images_of_another_camera_are_stored_beside_the_cloud(tmp_path):
+    """--images in Adroit: the named camera's RGB frames (here the far "vil_camera"; the cloud stays the "fixed" one's),
+    and a camera the model lacks is refused with the ones it has."""
+    adroit_experts_or_skip()
+    out = tmp_path / "hammer.h5"
+    small = ("--width", "64", "--height", "64", "--num-points", "64", "--valid-fraction", "0")
+    r = run_cli("collect", *ADROIT_ARGS[:4], "--episodes", "1", *ADROIT_ARGS[6:], *small, "--images", "vil_camera", "--out", out)
+    assert r.returncode == 0, r.stderr
+    cfg = CollectConfig.from_dict(read_info(out).config)
+    assert cfg.obs.images == ("vil_camera",) and cfg.obs.camera == "fixed"
+    with h5py.File(out, "r") as f:
+        frames, cloud = f["data/demo_0/obs/images/vil_camera"][()], f["data/demo_0/obs/point_cloud"]
+        assert frames.shape == (cloud.shape[0], 64, 64, 3) and frames.dtype == np.uint8
+        assert frames.std() > 5 and not np.array_equal(frames[0], frames[-1])  # a scene, and the hand moves in it
+    r = run_cli("collect", *ADROIT_ARGS[:4], "--episodes", "1", *ADROIT_ARGS[6:], *small, "--images", "top",
+                "--out", tmp_path / "bad.h5")
+    assert r.returncode == 2 and "camera 'top' is not in this model; cameras:" in r.stderr and "vil_camera" in r.stderr
+    assert not (tmp_path / "bad.h5").exists()
