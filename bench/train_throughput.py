@@ -31,7 +31,7 @@ import torch
 
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.cli import DefaultsHelpFormatter, output_file, positive_int, run_main
-from stamp_ms.cpu_allocator import tcmalloc_loaded
+from stamp_ms.cpu_allocator import malloc_in_use
 from stamp_ms.data.hdf5_format import Episode, write_dataset
 from stamp_ms.models import make_config
 from train.trainer import TrainConfig, Trainer
@@ -71,7 +71,7 @@ def measure(policy: str, args: argparse.Namespace, data: Path, out: Path) -> dic
     dt = (time.perf_counter() - t0) / args.steps
     return {"policy": policy, "step_ms": 1e3 * dt, "samples_per_s": args.batch_size / dt, "peak_mem_mib": peak,
             "params": sum(p.numel() for p in tr.policy.parameters()), "frames_per_window": pcfg.obs_horizon,
-            "malloc": "tcmalloc" if tcmalloc_loaded() else "system"}
+            "malloc": malloc_in_use()}
 
 
 def build_parser() -> argparse.ArgumentParser:

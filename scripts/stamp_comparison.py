@@ -15,9 +15,9 @@ reported beside it.
 from __future__ import annotations
 
 import statistics
-import sys
 from pathlib import Path
 
+from stamp_ms.cli import run_main
 from stamp_ms.errors import StampError
 from train.study_plan import StudyConfig, parse_argv, plan_stages, run_key
 from train.study_rules import Run, Runs, complete, mean_sd, plot_held_out_curves, pooled, rule_report_main, success_drop
@@ -28,13 +28,16 @@ ROWS = {OWN: ("stamp", "flowpolicy", "dp3"), EQUAL: ("stamp-equal", "flowpolicy-
 START, END = "<!-- comparison tables: scripts/stamp_comparison.py -->", "<!-- end comparison tables -->"
 
 
-def stamp_delta_t(cfg: StudyConfig) -> float:
-    """The Δt that the study's own-settings STAMP trains with: its options on top of the model's default."""
+def stamp_delta_ts(cfg: StudyConfig) -> set[float]:
+    """The Δt that the study's own-settings STAMP trains with in each of its stages: its options on top of the model's
+    default (a suite's own options may differ)."""
     from train.run import policy_config
 
-    first = "train-" + run_key(*cfg.tasks[0], "stamp", cfg.seeds[0])
-    stage = next(s for s in plan_stages(cfg, "cpu") if s.id == first)
-    return policy_config(parse_argv("train", list(stage.argv), f"stage {first}")).cfm_delta_t
+    stamp = {"train-" + run_key(suite, task, "stamp", seed) for suite, task in cfg.tasks for seed in cfg.seeds}
+    stages = [s for s in plan_stages(cfg, "cpu") if s.id in stamp]
+    if not stages:
+        raise StampError("the study has no variant named stamp: the comparison's own-settings STAMP (docs/results/stamp-comparison.md)")
+    return {policy_config(parse_argv("train", list(s.argv), f"stage {s.id}")).cfm_delta_t for s in stages}
 
 
 def row_variants(row: str, cfg: StudyConfig) -> dict[str, str]:
@@ -42,9 +45,9 @@ def row_variants(row: str, cfg: StudyConfig) -> dict[str, str]:
     only where their Δt is the equal row's 0.1; a missing flowpolicy-equal stays missing (its verdicts pending)."""
     names = dict(zip(POLICIES, ROWS[row]))
     if row == EQUAL and "stamp-equal" not in cfg.policies:
-        if stamp_delta_t(cfg) != 0.1:
-            raise StampError(f"the study has no stamp-equal, but its stamp trains at Δt {stamp_delta_t(cfg)}, not the equal "
-                             "row's 0.1: add a stamp-equal variant with cfm-delta-t = 0.1 (docs/results/stamp-comparison.md)")
+        if (dts := stamp_delta_ts(cfg)) != {0.1}:
+            raise StampError(f"the study has no stamp-equal, but its stamp trains at Δt {', '.join(map(str, sorted(dts)))}, not "
+                             "the equal row's 0.1: add a stamp-equal variant with cfm-delta-t = 0.1 (docs/results/stamp-comparison.md)")
         names["STAMP"] = "stamp"
     return names
 
@@ -113,4 +116,4 @@ def figures(runs: Runs, cfg: StudyConfig, folder: Path) -> list[Path]:
 
 
 if __name__ == "__main__":
-    sys.exit(rule_report_main(__doc__, tables, (START, END), figures))
+    run_main(lambda: rule_report_main(__doc__, tables, (START, END), figures))

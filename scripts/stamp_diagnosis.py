@@ -13,9 +13,9 @@ doc's markers; --figures writes the learning curves (PNG).
 from __future__ import annotations
 
 import statistics
-import sys
 from pathlib import Path
 
+from stamp_ms.cli import run_main
 from train.study_plan import StudyConfig
 from train.study_rules import (
     Run,
@@ -116,7 +116,7 @@ def tables(runs: Runs, cfg: StudyConfig, commit: str) -> str:
              "| --- | --- | --- | --- | --- | --- |"]
     for rung in LADDER:
         mse, succ, n = cell(runs.get(rung, []))
-        lines.append(f"| {rung} | {mse} | {succ} | {per_task(runs.get(rung, []), tasks)} | {n} | {'void' if void else verdicts.get(rung, '')} |")
+        lines.append(f"| {rung} | {mse} | {succ} | {per_task(runs.get(rung, []), tasks)} | {n} | {'void' if void and rung in verdicts else verdicts.get(rung, '')} |")
     order = ladder_verdicts(runs)
     first = next((i for i, (_, v) in enumerate(order) if v.startswith("drops")), None)
     pending_before = any(v == "pending" for _, v in order[:first])  # all rungs when none drops
@@ -147,4 +147,4 @@ def figures(runs: Runs, cfg: StudyConfig, folder: Path) -> list[Path]:
 
 
 if __name__ == "__main__":
-    sys.exit(rule_report_main(__doc__, tables, (START, END), figures))
+    run_main(lambda: rule_report_main(__doc__, tables, (START, END), figures))

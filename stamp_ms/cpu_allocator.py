@@ -33,7 +33,8 @@ def malloc_choice() -> str:
     """STAMP_MALLOC's value; anything but tcmalloc or system is refused, not read as the default."""
     choice = os.environ.get(SWITCH, "tcmalloc")
     if choice not in CHOICES:
-        sys.exit(f"error: {SWITCH}={choice!r}: use {SWITCH}=tcmalloc (the default) or {SWITCH}=system (glibc's malloc)")
+        print(f"error: {SWITCH}={choice!r}: use {SWITCH}=tcmalloc (the default) or {SWITCH}=system (glibc's malloc)", file=sys.stderr)
+        sys.exit(2)
     return choice
 
 
@@ -51,12 +52,19 @@ def tcmalloc_library() -> str | None:
     return None
 
 
-def tcmalloc_loaded() -> bool:
-    """Whether this process runs on tcmalloc (Linux: a tcmalloc library is mapped)."""
+def malloc_in_use() -> str:
+    """The malloc this process runs on: tcmalloc, jemalloc, mimalloc or hoard where its library is mapped (Linux),
+    else "system"."""
     try:
-        return "tcmalloc" in Path("/proc/self/maps").read_text()
+        maps = Path("/proc/self/maps").read_text()
     except OSError:
-        return False
+        return "system"
+    return next((m for m in MALLOCS if m in maps), "system")
+
+
+def tcmalloc_loaded() -> bool:
+    """Whether this process runs on tcmalloc."""
+    return malloc_in_use() == "tcmalloc"
 
 
 def declined() -> bool:
@@ -72,9 +80,10 @@ def tcmalloc_environment() -> dict[str, str] | None:
         return None  # a preload that failed is not retried: the loader has already said why on stderr
     lib = tcmalloc_library()
     if lib is None:
-        print("note: no libtcmalloc on this machine, so this runs on glibc's malloc, ~2.3x slower a CPU training step "
-              f"(stamp_ms/cpu_allocator.py). scripts/setup_system.sh installs it; {SWITCH}=system hides this note.",
-              file=sys.stderr)
+        if sys.platform.startswith("linux"):
+            print("note: no libtcmalloc on this machine, so this runs on glibc's malloc, ~2.3x slower a CPU training step "
+                  f"(stamp_ms/cpu_allocator.py). scripts/setup_system.sh installs it; {SWITCH}=system hides this note.",
+                  file=sys.stderr)
         return None
     preload = os.environ.get("LD_PRELOAD", "")
     return dict(os.environ, LD_PRELOAD=" ".join(filter(None, [lib, preload])), **{RESTARTED: "1"},
@@ -92,7 +101,7 @@ def started_for_this_program() -> bool:
     if sys.argv[0] == "-c":
         return True
     spec = getattr(__main__, "__spec__", None)
-    if spec is not None and head == spec.name:  # python -m MODULE
+    if spec is not None and head in (spec.name, spec.name.removesuffix(".__main__")):  # python -m MODULE (or PACKAGE)
         return True
     main_file = getattr(__main__, "__file__", None)
     return main_file is not None and Path(head).resolve() == Path(main_file).resolve()

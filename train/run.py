@@ -48,7 +48,7 @@ from stamp_ms.cli import (
     run_main,
     seed,
 )
-from stamp_ms.cpu_allocator import tcmalloc_loaded
+from stamp_ms.cpu_allocator import malloc_in_use
 from stamp_ms.data import read_info
 from stamp_ms.errors import StampError
 from stamp_ms.models import POLICIES, UNET_PRESETS, Policy, PolicyConfig, make_config
@@ -253,7 +253,7 @@ def write_results(trainer: Trainer, evaluator: RolloutEvaluator | None, args: ar
     best = sorted(evals, key=lambda h: h["success_rate"], reverse=True)[:5]
     results = {"policy": trainer.pcfg.policy, "preset": trainer.pcfg.preset, "suite": trainer.info.suite, "task": trainer.info.task,
                "seed": args.seed, "steps": trainer.state.step, "epochs": trainer.state.epoch,
-               "malloc": "tcmalloc" if tcmalloc_loaded() else "system",
+               "malloc": malloc_in_use(),
                "held_out": [{"step": h["step"], "epoch": h["epoch"], "val_action_mse": h["val_action_mse"]}
                             for h in trainer.state.history if "val_action_mse" in h]}
     if evals:

@@ -122,8 +122,8 @@ def plot_held_out_curves(runs: Runs, cfg: StudyConfig, path: Path, variants: lis
 
 
 def compute_spent(out: Path, cfg: StudyConfig) -> str:
-    """What the finished stages cost: CPU hours (each stage's wall time x the CPUs it held) per stage kind, from
-    done/<stage>.json. A stage's earlier failed attempts are not in its record and not counted."""
+    """What the finished stages cost: CPU hours (each stage's wall time x the CPUs the study file gives it) per stage
+    kind, from done/<stage>.json. A stage's earlier failed attempts are not in its record and not counted."""
     hours: dict[str, float] = {}
     wall = 0.0
     for stage in plan_stages(cfg, "cpu"):
@@ -135,7 +135,7 @@ def compute_spent(out: Path, cfg: StudyConfig) -> str:
         return "Compute: no stage finished yet."
     kinds = ", ".join(f"{kind} {h:.1f}" for kind, h in hours.items())
     return (f"Compute: {sum(hours.values()):.1f} CPU hours over the finished stages ({kinds}); their wall times add up to "
-            f"{wall / 3600:.1f} h, and the study runs 2 stages at a time on this project's 2-core machine.")
+            f"{wall / 3600:.1f} h.")
 
 
 def rule_report_main(doc: str, tables: Callable[[Runs, StudyConfig, str], str], markers: tuple[str, str],

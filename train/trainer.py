@@ -36,8 +36,7 @@ from stamp_ms.errors import StampError
 from stamp_ms.learning_curve import plot_learning_curve
 from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
 from stamp_ms.models.consistency_fm import FlowNoise
-from stamp_ms.worker_lifetime import children_ignore_interrupts
-from train.stop_request import StopRequest
+from train.stop_request import StopRequest, ignore_ctrl_c
 
 # The training options that decide the batches and the optimiser's steps: a resume that changed one would not
 # continue the run (the step count and where logs and checkpoints go may change).
@@ -255,6 +254,7 @@ class Trainer:
         self.sched.load_state_dict(ck["scheduler"])
         self.state = TrainState(**ck["state"])
         self._saved["latest.pt"] = self.state.step
+        self._held.clear()  # what this process wrote before no longer describes the files
         self._purge_step = self.state.step + 1
         if self.rank == 0:
             self._drop_log_past(self.state)
@@ -328,13 +328,13 @@ class Trainer:
         stop = StopRequest(enabled=self.world == 1)  # Ctrl-C: stop after the step, latest.pt saved (train/stop_request.py)
         try:
             with stop:
+                if st.batch_in_epoch >= self.steps_per_epoch:  # stopped (Ctrl-C) after an epoch's last step: end it now
+                    self._end_epoch()
                 while st.step < end and not stop.requested:
                     self.batches.set_epoch(st.epoch, st.batch_in_epoch)
                     loader = DataLoader(self.dataset, batch_sampler=self.batches, collate_fn=collate_stretches,
-                                        num_workers=tcfg.num_workers, persistent_workers=False)
-                    with children_ignore_interrupts():  # loader workers start here: Ctrl-C is this process's to handle
-                        batches = iter(loader)
-                    for batch in batches:
+                                        num_workers=tcfg.num_workers, persistent_workers=False, worker_init_fn=ignore_ctrl_c)
+                    for batch in loader:
                         logs, gnorm, windows = self._optimise(batch)
                         st.step += 1
                         st.batch_in_epoch += 1
@@ -356,6 +356,7 @@ class Trainer:
             bar.close()
         if stop.requested:
             self.save("latest.pt")  # a resume ends the epoch (evaluation included) where it stopped
+            self._close_loggers()
             print(f"stopped at step {st.step} of {self.total_steps}: {self.out / 'latest.pt'} holds it; run {self._again()}",
                   file=sys.stderr)
             raise KeyboardInterrupt
@@ -401,12 +402,18 @@ class Trainer:
             self.save("latest.pt")
 
     def _finish(self) -> None:
-        """The final evaluation (unless the last epoch just had it), the last checkpoint, the loggers closed."""
+        """The final evaluation (unless the last epoch just had it), the last checkpoint, the loggers closed. The
+        trained weights are saved before that evaluation too: an interruption during it loses none of the training."""
         st = self.state
         if not st.history or st.history[-1]["step"] != st.step:
+            if self.rank == 0:
+                self.save("latest.pt")
             self.evaluate()
         if self.rank == 0:
             self.save("latest.pt")
+        self._close_loggers()
+
+    def _close_loggers(self) -> None:
         if self._writer is not None:
             self._writer.close()
         if self._wandb is not None:

@@ -89,9 +89,10 @@ def test_export_replays_in_maniskill(maniskill_dataset, tmp_path):
     (replayed,) = tmp_path.glob("exported.state.*.h5")
     ds = ManiSkillTrajectoryDataset(str(replayed))
     with h5py.File(ours, "r") as a:
-        actions = np.vstack([a[f"data/demo_{k}/actions"][()] for k in (0, 1)])
-    assert len(ds) == len(actions) and np.array_equal(np.asarray(ds.actions), actions)
-    assert np.asarray(ds[0]["obs"]).shape[-1] > 0 and bool(ds.success[-1])
+        per_demo = [a[f"data/demo_{k}/actions"][()] for k in (0, 1)]
+    assert len(ds) == sum(map(len, per_demo)) and np.array_equal(np.asarray(ds.actions), np.vstack(per_demo))
+    last_steps = np.cumsum([len(x) for x in per_demo]) - 1
+    assert np.asarray(ds[0]["obs"]).shape[-1] > 0 and np.asarray(ds.success)[last_steps].all()  # each episode ends a success
     r = run_cli("convert", "--to", "maniskill", ours, "--out", stem)
     assert r.returncode == 2 and "left untouched" in r.stderr
 

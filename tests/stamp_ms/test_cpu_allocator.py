@@ -18,6 +18,8 @@ def glibc_environment(**env: str) -> dict[str, str]:
 
 
 def probe(**env: str) -> list[str]:
+    """The probe's output lines; on a machine with tcmalloc, so that "system" means it was kept off, not missing."""
+    assert tcmalloc_library(), "no libtcmalloc: scripts/setup_system.sh installs Debian's libtcmalloc-minimal4"
     r = subprocess.run([sys.executable, "-c", PROBE, "--an", "argument"], cwd=REPO, env=glibc_environment(**env),
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
@@ -36,7 +38,7 @@ def test_stamp_malloc_system_keeps_glibc_and_another_value_is_refused():
     assert lines[1:] == ["system ['--an', 'argument']"]
     r = subprocess.run([sys.executable, "-c", PROBE], cwd=REPO, env=glibc_environment(**{SWITCH: "glibc"}),
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1 and f"{SWITCH}='glibc'" in r.stderr and f"{SWITCH}=system" in r.stderr
+    assert r.returncode == 2 and f"{SWITCH}='glibc'" in r.stderr and f"{SWITCH}=system" in r.stderr
 
 
 def test_no_restart_over_a_preloaded_malloc_or_a_second_time():
@@ -49,6 +51,7 @@ def test_no_restart_over_a_preloaded_malloc_or_a_second_time():
 def test_a_host_running_the_program_inside_is_not_replaced(tmp_path):
     """runpy (as IPython's %run) runs the program as __main__ inside the host: a restart would replace the host."""
     (tmp_path / "program.py").write_text(PROBE)
+    assert tcmalloc_library()
     host = f"import runpy; runpy.run_path({str(tmp_path / 'program.py')!r}, run_name='__main__'); print('host goes on')"
     r = subprocess.run([sys.executable, "-c", host], cwd=REPO, env=glibc_environment(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

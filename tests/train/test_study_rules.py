@@ -16,4 +16,4 @@ def test_compute_spent_sums_each_stage_kinds_cpu_hours(tmp_path):
     write_json_atomic(record_path(train.id, tmp_path), {"wall_s": 3600.0})
     text = compute_spent(tmp_path, cfg)
     assert text.startswith("Compute: 2.0 CPU hours over the finished stages (collect 1.0, train 1.0)"), text
-    assert "wall times add up to 1.5 h" in text
+    assert text.endswith("wall times add up to 1.5 h.")
