@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from stamp_ms.commands import COMMANDS
 from tests.conftest import REPO
+from train.commands import COMMANDS
 
 SCRIPTS = tomllib.loads((Path(REPO) / "pyproject.toml").read_text())["project"]["scripts"]
 
@@ -16,7 +16,7 @@ SCRIPTS = tomllib.loads((Path(REPO) / "pyproject.toml").read_text())["project"][
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
 def test_console_command_prints_the_scripts_help(name):
-    assert SCRIPTS[name].startswith("stamp_ms.commands:")
+    assert SCRIPTS[name].startswith("train.commands:")
     module = COMMANDS[name]
     exe = Path(sys.executable).parent / name
     assert exe.exists(), f"{name} is not installed: rerun `make setup` (pip install -e .)"
