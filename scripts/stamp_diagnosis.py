@@ -1,23 +1,29 @@
 """The STAMP diagnosis (studies/stamp-diagnosis.toml): its tables, learning curves and the decision rule, applied.
 
   python scripts/stamp_diagnosis.py runs/study-diagnosis [--markdown docs/results/stamp-diagnosis.md] [--figures DIR]
+      [--comparison-study studies/stamp-comparison.toml]
 
 Reads each run of the study's folder (results.json: the held-out action MSE after epochs 2, 4, ..., 10;
 eval.json: the final EMA weights' successes) and applies the rule that docs/results/stamp-diagnosis.md
 declared before the runs: the check that STAMP's code path reproduces FlowPolicy, the first ladder rung
 that drops, and the teacher / Δt and time-index winners. A verdict whose runs are not all finished is
 "pending", never drawn from part of them. With --markdown the tables replace the text between the
-doc's markers; --figures writes the learning curves (PNG).
+doc's markers; --figures writes the learning curves (PNG). Once every rule has chosen, --comparison-study writes
+the comparison's study file (docs/results/stamp-comparison.md) with STAMP at the chosen options.
 """
 
 from __future__ import annotations
 
+import json
 import statistics
 from pathlib import Path
+from typing import Any
 
 from stamp_ms.cli import run_main
-from train.study_plan import StudyConfig
+from stamp_ms.errors import StampError
+from train.study_plan import StudyConfig, options_for
 from train.study_rules import (
+    FileFromRule,
     Run,
     Runs,
     complete,
@@ -29,6 +35,7 @@ from train.study_rules import (
     success_drop,
 )
 
+COMPARISON_GROUPS = (("MetaWorld Easy", ("button-press-wall", "dial-turn", "door-close")), ("MetaWorld Medium", ("coffee-pull",)))
 LADDER = ["r00-flowpolicy", "r01-stamp-path", "r02-teacher", "r03-condition", "r04-horizon", "r05-history", "r06-points",
           "r07-time", "r08-pyramid", "r09-gates", "r10-prior", "r11-inpaint"]
 TEACHERS = {"r11-inpaint": ("eval-ema", 0.1), "t-ema-dt0.1": ("ema", 0.1), "t-online-dt0.1": ("online", 0.1),
@@ -146,5 +153,88 @@ def figures(runs: Runs, cfg: StudyConfig, folder: Path) -> list[Path]:
     return [folder / "ladder.png", folder / "teacher.png"]
 
 
+def variant_options(cfg: StudyConfig, variant: str) -> dict[str, Any]:
+    """The train options a diagnosis variant's MetaWorld stages get: [train], its policy's and the suite's sub-tables,
+    then the variant's own."""
+    policy, extra = cfg.arm(variant)
+    return options_for(cfg.train, "train", "metaworld", policy, extra=extra)
+
+
+def rule_choices(runs: Runs) -> tuple[str, str, str]:
+    """(the teacher rule's variant, the time rule's variant, r11's ladder verdict): what rules 2-4 read off. Refused
+    while rule 0 fails or a rule is pending."""
+    if (shared := shared_code_check(runs)) != "reproduced":
+        raise StampError(f"the diagnosis has not chosen: rule 0 (r01 = r00) is {shared.split(':')[0]}")
+    choices = (winner(runs, list(TEACHERS), TODAY_TEACHER)[0], winner(runs, list(TIMES), TODAY_TIME)[0],
+               dict(ladder_verdicts(runs))["r11-inpaint"])
+    if "pending" in choices:
+        raise StampError("the diagnosis has not chosen: runs its rules read are missing; finish it with "
+                         "train/study.py run studies/stamp-diagnosis.toml")
+    return choices
+
+
+def chosen_settings(runs: Runs, cfg: StudyConfig) -> dict[str, Any]:
+    """STAMP's options that rules 2-4 chose (teacher, its decay, Δt, time index, inpainting), read from the winning
+    variants' own options."""
+    teacher, time, inpaint = rule_choices(runs)
+    t = variant_options(cfg, teacher)
+    return {"teacher": t["teacher"], "teacher-decay": t["teacher-decay"], "cfm-delta-t": t["cfm-delta-t"],
+            "time-index": variant_options(cfg, time)["time-index"],
+            "inpaint-prob": 0.0 if inpaint.startswith("drops") else variant_options(cfg, "r11-inpaint")["inpaint-prob"]}
+
+
+def comparison_study(runs: Runs, cfg: StudyConfig) -> str:
+    """studies/stamp-comparison.toml as docs/results/stamp-comparison.md declared it: the diagnosis's budget, STAMP at
+    the options the rule chose, each baseline at its repository's settings, and the equal row at Δt 0.1."""
+    chosen = chosen_settings(runs, cfg)
+    budget = {k: v for k, v in cfg.train.items() if not isinstance(v, dict) and k != "cfm-delta-t"}
+    stamp = {**{k: v for k, v in cfg.train["stamp"].items() if k not in chosen}, **chosen}
+    equal = [] if chosen["cfm-delta-t"] == 0.1 else ["stamp-equal"]
+    variants = {"flowpolicy-equal": {"policy": "flowpolicy", "cfm-delta-t": 0.1}}
+    if equal:
+        variants["stamp-equal"] = {"policy": "stamp", "cfm-delta-t": 0.1}
+    tables = [("collect", cfg.collect), ("train", budget), ("train.stamp", stamp),
+              ("train.flowpolicy", {"cfm-delta-t": 0.01}), ("train.dp3", {"inference-steps": 10}), ("eval", cfg.eval)]
+    tables += [(f"variants.{name}", v) for name, v in variants.items()]
+    lines = ["# STAMP, FlowPolicy and DP3 on 4 MetaWorld tasks the diagnosis did not use (issue #23). The protocol is",
+             "# docs/results/stamp-comparison.md, declared before any run; scripts/stamp_comparison.py applies its verdict.",
+             "# Written by scripts/stamp_diagnosis.py --comparison-study. STAMP's options are the diagnosis rule's choice:",
+             "# teacher and Δt of {}, time index of {}, inpainting: r11 against r10 {}.".format(*rule_choices(runs)),
+             "#   python train/study.py run studies/stamp-comparison.toml --out runs/study-comparison --num-cpus 2",
+             "[study]", 'name = "stamp-comparison"',
+             'description = "STAMP at the defaults the diagnosis chose, FlowPolicy and DP3 at their repositories\' settings, and '
+             'the equal row at Δt 0.1, on 4 MetaWorld tasks the diagnosis did not use."',
+             f"budget = {_toml(cfg.budget)}",
+             f"policies = {_toml(['stamp', 'flowpolicy', 'dp3', 'flowpolicy-equal', *equal])}",
+             f"seeds = {_toml(cfg.seeds)}", f"retries = {cfg.retries}"]
+    for name, tasks in COMPARISON_GROUPS:
+        lines += ["", "[[groups]]", f"name = {_toml(name)}", 'suite = "metaworld"', f"tasks = {_toml(list(tasks))}"]
+    for name, table in tables:
+        lines += _toml_table(name, table)
+    return "\n".join(lines) + "\n"
+
+
+def _toml_table(name: str, table: dict[str, Any]) -> list[str]:
+    """`[name]` with its plain keys, then each sub-table (`[collect.adroit]`) after them."""
+    lines = ["", f"[{name}]", *(f"{k} = {_toml(v)}" for k, v in table.items() if not isinstance(v, dict))]
+    for k, v in table.items():
+        if isinstance(v, dict):
+            lines += _toml_table(f"{name}.{k}", v)
+    return lines
+
+
+def _toml(value: Any) -> str:
+    """A TOML literal of a study file's values (strings, numbers, booleans and lists of them)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)  # a JSON string is a TOML basic string
+    return "[" + ", ".join(_toml(v) for v in value) + "]"
+
+
 if __name__ == "__main__":
-    run_main(lambda: rule_report_main(__doc__, tables, (START, END), figures))
+    run_main(lambda: rule_report_main(__doc__, tables, (START, END), figures, files=(FileFromRule(
+        "comparison-study", "write the comparison's study file (studies/stamp-comparison.toml) with STAMP at the options "
+        "the rule chose; refused while the rule is pending, and never over an existing file", comparison_study),)))

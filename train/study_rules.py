@@ -20,6 +20,7 @@ from typing import Callable
 
 from stamp_ms.atomic_files import write_text_atomic
 from stamp_ms.doc_blocks import fill_block
+from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
 from train.study_plan import StudyConfig, load_study, plan_stages, run_dir
 from train.study_stages import read_json, record_path
@@ -138,15 +139,34 @@ def compute_spent(out: Path, cfg: StudyConfig) -> str:
             f"{wall / 3600:.1f} h.")
 
 
+@dataclass(frozen=True)
+class FileFromRule:
+    """An extra output of a rule's report script: `--<flag> PATH` writes `text(runs, cfg)` to a new file (a study file
+    that the rule's outcome decides). `text` raises StampError while the rule has not decided."""
+
+    flag: str
+    help: str
+    text: Callable[[Runs, StudyConfig], str]
+
+
+def write_new_file(path: Path, text: str) -> None:
+    """Write `text` to `path` atomically, refusing a file that exists (it may be a study already under way)."""
+    if path.exists():
+        raise StampError(f"{path} exists and was left as it is: remove it first, or give another path")
+    write_text_atomic(path, text)
+
+
 def rule_report_main(doc: str, tables: Callable[[Runs, StudyConfig, str], str], markers: tuple[str, str],
-                     figures: Callable[[Runs, StudyConfig, Path], list[Path]]) -> int:
+                     figures: Callable[[Runs, StudyConfig, Path], list[Path]], files: tuple[FileFromRule, ...] = ()) -> int:
     """The command line of a rule's report script (`doc`: its docstring): print the tables of a study folder, put
-    them between the markers of --markdown, and draw the figures into --figures."""
+    them between the markers of --markdown, draw the figures into --figures, and write each of `files`."""
     p = argparse.ArgumentParser(description=doc.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=doc.split("\n\n", 1)[1])
     p.add_argument("out", type=Path, help="the study's folder (train/study.py run ... --out)")
     p.add_argument("--markdown", type=Path, help="replace the tables between the markers of this doc")
     p.add_argument("--figures", type=Path, help="write the figures (PNG) into this folder")
+    for f in files:
+        p.add_argument("--" + f.flag, type=Path, metavar="PATH", help=f.help)
     args = p.parse_args()
     study_file = args.out / "study.toml"
     if not study_file.is_file():
@@ -165,4 +185,8 @@ def rule_report_main(doc: str, tables: Callable[[Runs, StudyConfig, str], str], 
             return 2
         write_text_atomic(args.markdown, filled)
         print(f"wrote {args.markdown}")
+    for f in files:
+        if (path := getattr(args, f.flag.replace("-", "_"))) is not None:
+            write_new_file(path, f.text(runs, cfg))
+            print(f"wrote {path}")
     return 0

@@ -86,6 +86,85 @@ def _cfg():
     return load_study(Path(REPO) / "studies" / "stamp-diagnosis.toml")
 
 
+def _finished(**changes) -> dict:
+    """Every variant of the diagnosis finished with the same numbers, then `changes`."""
+    runs = {v: variant(v, 0.2, 10) for v in _cfg().policies}
+    runs.update(changes)
+    return runs
+
+
+def _comparison(runs: dict, tmp_path: Path):
+    from train.study_plan import load_study
+
+    path = tmp_path / "stamp-comparison.toml"
+    path.write_text(diag.comparison_study(runs, _cfg()))
+    return load_study(path)
+
+
+def _train_configs(cfg) -> dict:
+    """Each variant's PolicyConfig as its first train stage would build it, and that stage's options."""
+    from train.run import policy_config
+    from train.study_plan import parse_argv, plan_stages
+
+    out = {}
+    for s in plan_stages(cfg, "cpu"):
+        if s.kind == "train":
+            args = parse_argv("train", list(s.argv), s.id)
+            variant = Path(s.argv[s.argv.index("--out") + 1]).parent.name  # runs/<suite>/<task>/<variant>/seed<k>
+            out.setdefault(variant, (policy_config(args), args))
+    return out
+
+
+def test_no_comparison_study_while_the_rule_has_not_chosen():
+    runs = _finished()
+    runs["time-none"][3].successes = None
+    with pytest.raises(diag.StampError, match="has not chosen: runs its rules read are missing"):
+        diag.comparison_study(runs, _cfg())
+    runs = _finished(**{"r01-stamp-path": variant("r01-stamp-path", 0.21, 10)})
+    with pytest.raises(diag.StampError, match=r"rule 0 \(r01 = r00\) is DIFFERS"):
+        diag.comparison_study(runs, _cfg())
+
+
+def test_the_comparison_study_carries_the_rules_choice_and_the_declared_protocol(tmp_path):
+    runs = _finished(**{"t-online-dt0.1": variant("t-online-dt0.1", 0.1, 14)})  # the teacher and the time winner
+    cfg = _comparison(runs, tmp_path)
+    assert [t for _, t in cfg.tasks] == ["button-press-wall", "dial-turn", "door-close", "coffee-pull"]
+    assert cfg.policies == ["stamp", "flowpolicy", "dp3", "flowpolicy-equal"]  # STAMP's own Δt is 0.1: no stamp-equal
+    assert cfg.seeds == [0, 1] and cfg.collect == _cfg().collect and cfg.eval == _cfg().eval
+    built = _train_configs(cfg)
+    stamp, args = built["stamp"]
+    assert (stamp.teacher, stamp.cfm_delta_t, stamp.time_index, stamp.inpaint_prob) == ("online", 0.1, "absolute", 0.25)
+    assert built["flowpolicy"][0].cfm_delta_t == 0.01 and built["flowpolicy-equal"][0].cfm_delta_t == 0.1
+    assert (built["dp3"][0].generator, built["dp3"][0].inference_steps) == ("ddim", 10)
+    diagnosis = _train_configs(_cfg())["r11-inpaint"][1]
+    for name in ("preset", "epochs", "batch_size", "stretch", "lr", "warmup_steps", "eval_every", "n_act", "history"):
+        assert getattr(args, name) == getattr(diagnosis, name), name  # the diagnosis's budget
+    assert comp_row_variants(cfg)["STAMP"] == "stamp"
+
+
+def test_a_chosen_delta_t_of_0_01_adds_stamps_equal_row_and_a_drop_at_r11_turns_inpainting_off(tmp_path):
+    runs = _finished(**{"t-stopgrad-dt0.01": variant("t-stopgrad-dt0.01", 0.1, 14),
+                        "time-window": variant("time-window", 0.1, 14),
+                        "r11-inpaint": variant("r11-inpaint", 0.2, 2)})  # 10/20 at r10 -> 2/20
+    cfg = _comparison(runs, tmp_path)
+    assert cfg.policies[-1] == "stamp-equal"
+    built = _train_configs(cfg)
+    stamp = built["stamp"][0]
+    assert (stamp.teacher, stamp.cfm_delta_t, stamp.time_index, stamp.inpaint_prob) == ("stopgrad", 0.01, "window", 0.0)
+    equal = built["stamp-equal"][0]
+    assert (equal.teacher, equal.cfm_delta_t, equal.time_index, equal.inpaint_prob) == ("stopgrad", 0.1, "window", 0.0)
+    assert comp_row_variants(cfg)["STAMP"] == "stamp-equal"
+    assert "teacher and Δt of t-stopgrad-dt0.01, time index of time-window, inpainting: r11 against r10 drops (success)" in (
+        tmp_path / "stamp-comparison.toml").read_text()
+
+
+def comp_row_variants(cfg) -> dict:
+    spec = importlib.util.spec_from_file_location("stamp_comparison", Path(REPO) / "scripts" / "stamp_comparison.py")
+    comp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(comp)
+    return comp.row_variants(comp.EQUAL, cfg)
+
+
 @pytest.mark.slow
 def test_the_script_reads_a_study_folder_and_writes_between_the_markers(tmp_path):
     cfg = _cfg()
@@ -109,6 +188,10 @@ def test_the_script_reads_a_study_folder_and_writes_between_the_markers(tmp_path
     assert "| r00-flowpolicy | 0.1400 ± 0.0000 | 28/80 (35 %) | 14/40 · 14/40 · – | 4 of 6 |" in text
     assert "**Rule's choice:** pending" in text
     assert (tmp_path / "fig" / "ladder.png").stat().st_size > 1000
+    study = tmp_path / "comparison.toml"
+    r = subprocess.run([sys.executable, "scripts/stamp_diagnosis.py", str(tmp_path), "--comparison-study", str(study)],
+                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "the diagnosis has not chosen" in r.stderr and not study.exists()
     r = subprocess.run([sys.executable, "scripts/stamp_diagnosis.py", str(tmp_path / "nowhere")], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "holds no study.toml" in r.stderr
