@@ -161,8 +161,7 @@ class Trainer:
         self.out = Path(tcfg.out)
         self._writer = None
         self._wandb = None  # train.wandb_run.WandbRun, opened at the first log line when tcfg.wandb_project is set
-        self._saved: dict[str, int] = {}  # checkpoint name -> the step it holds on disk (known to this process)
-        self._held: dict[str, tuple[int, int, int, int]] = {}  # name -> (step, epoch, batch in epoch, evaluations) it holds
+        self._held: dict[str, tuple[int, int, int, int]] = {}  # checkpoint name -> (step, epoch, batch in epoch, evaluations) on disk
         self._last_save = time.monotonic()  # of latest.pt, for save_minutes
         self._purge_step: int | None = None  # set on resume: TensorBoard hides events from there on
 
@@ -202,8 +201,7 @@ class Trainer:
         """Write `name` atomically; a failed write (a full disk) is a StampError saying what the old file still holds.
         A file that already holds this very state is not written again (an epoch's end and the run's end, one step)."""
         path = self.out / name
-        st = self.state
-        held = (st.step, st.epoch, st.batch_in_epoch, len(st.history))
+        held = self._state_key()
         if self._held.get(name) == held and path.is_file():
             return path
         try:
@@ -211,22 +209,30 @@ class Trainer:
             write_checkpoint(self.checkpoint(), path)
         except OSError as e:
             raise StampError(self._unsaved(path, e)) from e
-        self._saved[name] = self.state.step
         self._held[name] = held
         if name == "latest.pt":
             self._last_save = time.monotonic()
         return path
 
+    def _state_key(self) -> tuple[int, int, int, int]:
+        """What a checkpoint of this moment holds: step, epoch, batch in the epoch and the evaluations made."""
+        st = self.state
+        return st.step, st.epoch, st.batch_in_epoch, len(st.history)
+
+    def _step_held(self, name: str) -> int | None:
+        """The step that checkpoint `name` holds on disk, as far as this process knows."""
+        return self._held[name][0] if name in self._held else None
+
     def _unsaved(self, path: Path, e: OSError) -> str:
-        if path.name in self._saved:
-            kept = f"{path.name} is untouched: it holds step {self._saved[path.name]}"
+        if (step := self._step_held(path.name)) is not None:
+            kept = f"{path.name} is untouched: it holds step {step}"
         else:
             kept = f"the previous {path.name} is untouched" if path.exists() else f"no {path.name} was written"
         return write_failure(f"{path} at step {self.state.step}", e, f"{kept} (a checkpoint replaces the old one only once written in full)",
                              f"run {self._again()} (or choose another --out)")
 
     def _again(self) -> str:
-        latest = self._saved.get("latest.pt")
+        latest = self._step_held("latest.pt")
         return f"the same command with --resume to continue from step {latest}" if latest is not None else "the same command again"
 
     def load(self, path: str | os.PathLike) -> None:
@@ -253,8 +259,8 @@ class Trainer:
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
         self.state = TrainState(**ck["state"])
-        self._saved["latest.pt"] = self.state.step
-        self._held.clear()  # what this process wrote before no longer describes the files
+        same_file = Path(path).resolve() == (self.out / "latest.pt").resolve()  # a resume (train/run.py)
+        self._held = {"latest.pt": self._state_key()} if same_file else {}  # what this process wrote no longer describes the files
         self._purge_step = self.state.step + 1
         if self.rank == 0:
             self._drop_log_past(self.state)
@@ -305,8 +311,9 @@ class Trainer:
             raise StampError(self._unlogged(f"the training log ({log} and {self.out / 'tb'})", e)) from e
 
     def _unlogged(self, what: str, e: OSError) -> str:
-        kept = (f"the checkpoints are untouched (latest.pt holds step {self._saved['latest.pt']}; a resume trims the log to it)"
-                if "latest.pt" in self._saved else "no checkpoint was written yet")
+        latest = self._step_held("latest.pt")
+        kept = (f"the checkpoints are untouched (latest.pt holds step {latest}; a resume trims the log to it)"
+                if latest is not None else "no checkpoint was written yet")
         return write_failure(f"{what} at step {self.state.step}", e, kept, f"run {self._again()}")
 
     # ---- the loop -------------------------------------------------------
@@ -420,7 +427,7 @@ class Trainer:
             self._wandb.close()
 
     def _diverged(self, loss: float, gnorm: float) -> str:
-        latest = self._saved.get("latest.pt")
+        latest = self._step_held("latest.pt")
         kept = (f"{self.out / 'latest.pt'} keeps step {latest}, the last finite state" if latest is not None
                 else "no checkpoint was written yet")
         return (f"training diverged at step {self.state.step + 1}: the loss is {loss:.4g}, the gradient norm {gnorm:.4g}: "
