@@ -8,13 +8,15 @@ eval.json: the final EMA weights' successes) and applies the rule that docs/resu
 declared before the runs: the check that STAMP's code path reproduces FlowPolicy, the first ladder rung
 that drops, and the teacher / Δt and time-index winners. A verdict whose runs are not all finished is
 "pending", never drawn from part of them. With --markdown the tables replace the text between the
-doc's markers; --figures writes the learning curves (PNG). Once every rule has chosen, --comparison-study writes
-the comparison's study file (docs/results/stamp-comparison.md) with STAMP at the chosen options.
+doc's markers; --figures writes the learning curves (PNG). Once rules 2-4 (the ones that set defaults) have chosen
+and rule 0 holds, --comparison-study writes the comparison's study file (docs/results/stamp-comparison.md) with
+STAMP at the chosen options; pending ladder verdicts (rule 1) change no default and do not hold it back.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import statistics
 from pathlib import Path
 from typing import Any
@@ -163,12 +165,14 @@ def variant_options(cfg: StudyConfig, variant: str) -> dict[str, Any]:
 def rule_choices(runs: Runs) -> tuple[str, str, str]:
     """(the teacher rule's variant, the time rule's variant, r11's ladder verdict): what rules 2-4 read off. Refused
     while rule 0 fails or a rule is pending."""
-    if (shared := shared_code_check(runs)) != "reproduced":
-        raise StampError(f"the diagnosis has not chosen: rule 0 (r01 = r00) is {shared.split(':')[0]}")
+    if (shared := shared_code_check(runs)) == "pending":
+        raise StampError("the diagnosis has not chosen: rule 0 (r01 = r00) is still pending")
+    if shared != "reproduced":
+        raise StampError(f"the diagnosis chooses nothing: {VOID}")
     choices = (winner(runs, list(TEACHERS), TODAY_TEACHER)[0], winner(runs, list(TIMES), TODAY_TIME)[0],
                dict(ladder_verdicts(runs))["r11-inpaint"])
     if "pending" in choices:
-        raise StampError("the diagnosis has not chosen: runs its rules read are missing; finish it with "
+        raise StampError("the diagnosis has not chosen: runs that rules 2-4 read are missing; finish it with "
                          "train/study.py run studies/stamp-diagnosis.toml")
     return choices
 
@@ -187,15 +191,18 @@ def comparison_study(runs: Runs, cfg: StudyConfig) -> str:
     """studies/stamp-comparison.toml as docs/results/stamp-comparison.md declared it: the diagnosis's budget, STAMP at
     the options the rule chose, each baseline at its repository's settings, and the equal row at Δt 0.1."""
     chosen = chosen_settings(runs, cfg)
+    if other := sorted(k for k, v in cfg.train.items() if isinstance(v, dict) and k != "stamp"):
+        raise StampError(f"the diagnosis's study file has train sub-tables {other}; the comparison's protocol says only how "
+                         "to carry [train.stamp]: write studies/stamp-comparison.toml by hand from this script's choice")
     budget = {k: v for k, v in cfg.train.items() if not isinstance(v, dict) and k != "cfm-delta-t"}
     stamp = {**{k: v for k, v in cfg.train["stamp"].items() if k not in chosen}, **chosen}
     equal = [] if chosen["cfm-delta-t"] == 0.1 else ["stamp-equal"]
     variants = {"flowpolicy-equal": {"policy": "flowpolicy", "cfm-delta-t": 0.1}}
     if equal:
         variants["stamp-equal"] = {"policy": "stamp", "cfm-delta-t": 0.1}
-    tables = [("collect", cfg.collect), ("train", budget), ("train.stamp", stamp),
-              ("train.flowpolicy", {"cfm-delta-t": 0.01}), ("train.dp3", {"inference-steps": 10}), ("eval", cfg.eval)]
-    tables += [(f"variants.{name}", v) for name, v in variants.items()]
+    tables = [(("collect",), cfg.collect), (("train",), budget), (("train", "stamp"), stamp),
+              (("train", "flowpolicy"), {"cfm-delta-t": 0.01}), (("train", "dp3"), {"inference-steps": 10}), (("eval",), cfg.eval)]
+    tables += [(("variants", name), v) for name, v in variants.items()]
     lines = ["# STAMP, FlowPolicy and DP3 on 4 MetaWorld tasks the diagnosis did not use (issue #23). The protocol is",
              "# docs/results/stamp-comparison.md, declared before any run; scripts/stamp_comparison.py applies its verdict.",
              "# Written by scripts/stamp_diagnosis.py --comparison-study. STAMP's options are the diagnosis rule's choice:",
@@ -214,24 +221,32 @@ def comparison_study(runs: Runs, cfg: StudyConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _toml_table(name: str, table: dict[str, Any]) -> list[str]:
+def _toml_table(name: tuple[str, ...], table: dict[str, Any]) -> list[str]:
     """`[name]` with its plain keys, then each sub-table (`[collect.adroit]`) after them."""
-    lines = ["", f"[{name}]", *(f"{k} = {_toml(v)}" for k, v in table.items() if not isinstance(v, dict))]
+    lines = ["", f"[{'.'.join(map(_toml_key, name))}]",
+             *(f"{_toml_key(k)} = {_toml(v)}" for k, v in table.items() if not isinstance(v, dict))]
     for k, v in table.items():
         if isinstance(v, dict):
-            lines += _toml_table(f"{name}.{k}", v)
+            lines += _toml_table((*name, k), v)
     return lines
 
 
+def _toml_key(key: str) -> str:
+    """A bare key where TOML allows one, else a quoted one (a variant named t-ema-dt0.1 holds a dot)."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else _toml(key)
+
+
 def _toml(value: Any) -> str:
-    """A TOML literal of a study file's values (strings, numbers, booleans and lists of them)."""
+    """A TOML literal of a study file's values: strings, numbers, booleans and lists of them."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float)):
         return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)  # a JSON string is a TOML basic string
-    return "[" + ", ".join(_toml(v) for v in value) + "]"
+    if isinstance(value, str):  # a JSON string is a TOML basic string, except that TOML wants DEL escaped too
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    raise TypeError(f"a study file holds no {type(value).__name__} value ({value!r})")
 
 
 if __name__ == "__main__":

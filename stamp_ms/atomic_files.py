@@ -76,6 +76,21 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
+def write_text_new(path: str | os.PathLike, text: str) -> Path:
+    """Write `text` to `path` whole, only where no file is: linked into place, which unlike a rename fails (with
+    FileExistsError) where a file is, even one that appeared while this wrote."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_temps(path)
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    try:
+        tmp.write_text(text)
+        os.link(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:

@@ -87,19 +87,28 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     return migrate_checkpoint(ck, p)
 
 
+# The fields an older format did not carry, at the values its code used. Pinned here rather than taken from today's
+# defaults, which a study may change (issue #23): an old checkpoint must go on computing what it computed.
+FORMAT1_IMPLIED: dict[str, Any] = {"horizon_past": 0, "fuse_frame": True, "time_index": "absolute"}  # format-1 stamp
+FORMAT2_IMPLIED: dict[str, Any] = {"teacher_decay": 0.95, "cfm_segment_weights": []}  # unused by format 2's teachers
+
+
 def migrate_checkpoint(ck: dict[str, Any], path: Path) -> dict[str, Any]:
     """An older checkpoint in the current format, as robomimic's `update_config` does, where that is exact; else refused."""
+    old = ck["format"]
     if ck["format"] == 1:
         ck = _format1_to_2(ck, path)
     if ck["format"] == 2:
         ck = _format2_to_3(ck)
+    if old != CKPT_FORMAT:
+        ck = {**ck, "policy_config": PolicyConfig.from_dict(ck["policy_config"]).to_dict()}  # validated, as written now
     return ck
 
 
 def _format1_to_2(ck: dict[str, Any], path: Path) -> dict[str, Any]:
     """Format 1 had no point-cloud normaliser and built the baselines another way (a fuse layer, a horizon from a_t).
     A format-1 stamp is exact in format 2: an identity point normaliser (low -1, high 1) and the new config fields at
-    their defaults compute what it computed. A format-1 dp3 / flowpolicy is not the published baseline and its weights
+    the values format 1 used (FORMAT1_IMPLIED) compute what it computed. A format-1 dp3 / flowpolicy is not the published baseline and its weights
     do not fit the current one: it is refused."""
     policy = ck["policy_config"].get("policy")
     if policy != "stamp":
@@ -107,17 +116,18 @@ def _format1_to_2(ck: dict[str, Any], path: Path) -> dict[str, Any]:
                          "(per-frame features concatenated, a horizon from a_{t-1}, 512 points, point normalisation); "
                          "its weights do not fit the current model. Retrain it with train/run.py.")
     identity = {"point_norm.low": -torch.ones(3), "point_norm.high": torch.ones(3)}
-    return {**ck, "format": 2, "model": {**ck["model"], **identity}, "ema": {**ck["ema"], "model": {**ck["ema"]["model"], **identity}}}
+    config = {**FORMAT1_IMPLIED, **ck["policy_config"]}
+    return {**ck, "format": 2, "policy_config": config, "model": {**ck["model"], **identity}, "ema": {**ck["ema"], "model": {**ck["ema"]["model"], **identity}}}
 
 
 def _format2_to_3(ck: dict[str, Any]) -> dict[str, Any]:
     """Format 2's teacher "ema" was the evaluation EMA ("eval-ema" now), and the policy's name chose its condition
     (stamp the memory, the baselines the concatenated tokens): both written out, the weights unchanged, exact."""
-    config = dict(ck["policy_config"])
+    config = {**FORMAT2_IMPLIED, **ck["policy_config"]}
     if config.get("teacher") == "ema":
         config["teacher"] = "eval-ema"
     config.setdefault("condition", "memory" if config.get("policy") == "stamp" else "concat")
-    return {**ck, "format": 3, "policy_config": PolicyConfig.from_dict(config).to_dict()}  # new fields at their defaults
+    return {**ck, "format": 3, "policy_config": config}
 
 
 def policy_from_checkpoint(path: str | os.PathLike, use_ema: bool = True) -> tuple[Policy, dict[str, Any]]:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms.atomic_files import write_text_atomic, write_text_new
 from stamp_ms.doc_blocks import fill_block
 from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
@@ -150,10 +150,11 @@ class FileFromRule:
 
 
 def write_new_file(path: Path, text: str) -> None:
-    """Write `text` to `path` atomically, refusing a file that exists (it may be a study already under way)."""
-    if path.exists():
-        raise StampError(f"{path} exists and was left as it is: remove it first, or give another path")
-    write_text_atomic(path, text)
+    """Write `text` to `path` whole, refusing a file that exists (it may be a study already under way)."""
+    try:
+        write_text_new(path, text)
+    except FileExistsError:
+        raise StampError(f"{path} exists and was left as it is: remove it first, or give another path") from None
 
 
 def rule_report_main(doc: str, tables: Callable[[Runs, StudyConfig, str], str], markers: tuple[str, str],

@@ -115,22 +115,60 @@ def _train_configs(cfg) -> dict:
     return out
 
 
-def test_no_comparison_study_while_the_rule_has_not_chosen():
+@pytest.mark.parametrize("missing, why", [("t-ema-dt0.01", "runs that rules 2-4 read are missing"),  # rule 2
+                                          ("time-none", "runs that rules 2-4 read are missing"),  # rule 3
+                                          ("r10-prior", "runs that rules 2-4 read are missing"),  # rule 4
+                                          ("r00-flowpolicy", r"rule 0 \(r01 = r00\) is still pending")])
+def test_no_comparison_study_while_a_rule_that_sets_a_default_is_pending(missing, why):
     runs = _finished()
-    runs["time-none"][3].successes = None
-    with pytest.raises(diag.StampError, match="has not chosen: runs its rules read are missing"):
+    runs[missing][3].successes = None
+    with pytest.raises(diag.StampError, match=why):
         diag.comparison_study(runs, _cfg())
+
+
+def test_no_comparison_study_from_a_void_diagnosis_and_pending_ladder_rungs_do_not_hold_it_back():
     runs = _finished(**{"r01-stamp-path": variant("r01-stamp-path", 0.21, 10)})
-    with pytest.raises(diag.StampError, match=r"rule 0 \(r01 = r00\) is DIFFERS"):
+    with pytest.raises(diag.StampError, match="chooses nothing: void: r01 does not reproduce r00"):
         diag.comparison_study(runs, _cfg())
+    runs = _finished()
+    runs["r05-history"][0].successes = None  # rule 1 only: it changes no default
+    assert "[train.stamp]" in diag.comparison_study(runs, _cfg())
+
+
+def test_a_train_sub_table_the_protocol_does_not_carry_is_refused():
+    import dataclasses
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, train={**cfg.train, "metaworld": {"n-act": 2}})
+    with pytest.raises(diag.StampError, match=r"train sub-tables \['metaworld'\]"):
+        diag.comparison_study(_finished(), cfg)
+
+
+def test_toml_keys_and_values_round_trip():
+    import tomllib
+
+    text = "\n".join(diag._toml_table(("variants", "t-ema-dt0.1"), {"policy": "stamp", "note": 'a "q" \x7f Δt', "lr": 2e-3,
+                                                                    "set": ["x=1", 2, 0.5, True], "sub": {"k": 1}}))
+    assert tomllib.loads(text) == {"variants": {"t-ema-dt0.1": {"policy": "stamp", "note": 'a "q" \x7f Δt', "lr": 0.002,
+                                                               "set": ["x=1", 2, 0.5, True], "sub": {"k": 1}}}}
+    for bad in (None, {"a": 1}, [None]):
+        with pytest.raises(TypeError, match="a study file holds no"):
+            diag._toml(bad)
 
 
 def test_the_comparison_study_carries_the_rules_choice_and_the_declared_protocol(tmp_path):
     runs = _finished(**{"t-online-dt0.1": variant("t-online-dt0.1", 0.1, 14)})  # the teacher and the time winner
-    cfg = _comparison(runs, tmp_path)
+    cfg, diagnosis = _comparison(runs, tmp_path), _cfg()
     assert [t for _, t in cfg.tasks] == ["button-press-wall", "dial-turn", "door-close", "coffee-pull"]
     assert cfg.policies == ["stamp", "flowpolicy", "dp3", "flowpolicy-equal"]  # STAMP's own Δt is 0.1: no stamp-equal
-    assert cfg.seeds == [0, 1] and cfg.collect == _cfg().collect and cfg.eval == _cfg().eval
+    assert (cfg.seeds, cfg.retries, cfg.collect, cfg.eval) == (diagnosis.seeds, diagnosis.retries, diagnosis.collect, diagnosis.eval)
+    # the file names each setting, also where it equals today's default: a later change of default must not change the study
+    plain = {k: v for k, v in diagnosis.train.items() if not isinstance(v, dict) and k != "cfm-delta-t"}
+    assert {k: v for k, v in cfg.train.items() if not isinstance(v, dict)} == plain and plain["stretch"] == 4
+    assert cfg.train["stamp"] == {"history": 7, "teacher": "online", "teacher-decay": 0.95, "cfm-delta-t": 0.1,
+                                  "time-index": "absolute", "inpaint-prob": 0.25}
+    assert (cfg.train["flowpolicy"], cfg.train["dp3"]) == ({"cfm-delta-t": 0.01}, {"inference-steps": 10})
+    assert cfg.variants == {"flowpolicy-equal": {"policy": "flowpolicy", "cfm-delta-t": 0.1}}
     built = _train_configs(cfg)
     stamp, args = built["stamp"]
     assert (stamp.teacher, stamp.cfm_delta_t, stamp.time_index, stamp.inpaint_prob) == ("online", 0.1, "absolute", 0.25)
@@ -147,7 +185,8 @@ def test_a_chosen_delta_t_of_0_01_adds_stamps_equal_row_and_a_drop_at_r11_turns_
                         "time-window": variant("time-window", 0.1, 14),
                         "r11-inpaint": variant("r11-inpaint", 0.2, 2)})  # 10/20 at r10 -> 2/20
     cfg = _comparison(runs, tmp_path)
-    assert cfg.policies[-1] == "stamp-equal"
+    assert cfg.policies[-1] == "stamp-equal" and cfg.variants["stamp-equal"] == {"policy": "stamp", "cfm-delta-t": 0.1}
+    assert (cfg.train["stamp"]["teacher"], cfg.train["stamp"]["cfm-delta-t"], cfg.train["stamp"]["inpaint-prob"]) == ("stopgrad", 0.01, 0.0)
     built = _train_configs(cfg)
     stamp = built["stamp"][0]
     assert (stamp.teacher, stamp.cfm_delta_t, stamp.time_index, stamp.inpaint_prob) == ("stopgrad", 0.01, "window", 0.0)

@@ -2,7 +2,9 @@
 
 import json
 
-from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
+import pytest
+
+from stamp_ms.atomic_files import write_json_atomic, write_text_atomic, write_text_new
 
 
 def test_atomic_writes_replace_whole_files(tmp_path):
@@ -11,3 +13,11 @@ def test_atomic_writes_replace_whole_files(tmp_path):
     write_text_atomic(path, "second")
     assert path.read_text() == "second"
     assert sorted(p.name for p in path.parent.iterdir()) == ["report.json"]
+
+
+def test_write_text_new_never_replaces_a_file(tmp_path):
+    path = tmp_path / "sub" / "study.toml"
+    assert write_text_new(path, "a\n") == path and path.read_text() == "a\n"
+    with pytest.raises(FileExistsError):
+        write_text_new(path, "b\n")  # no check beforehand: the link itself refuses
+    assert path.read_text() == "a\n" and sorted(p.name for p in path.parent.iterdir()) == ["study.toml"]

@@ -85,6 +85,25 @@ def test_a_format1_baseline_checkpoint_is_refused_with_what_to_do(tmp_path):
         load_checkpoint(tmp_path / "future.pt")
 
 
+@pytest.mark.parametrize("old", [1, 2])
+def test_an_old_format_takes_no_field_from_todays_defaults(tmp_path, old):
+    """Every field an old format lacks gets the value that format used (FORMAT*_IMPLIED), never today's default:
+    the diagnosis study may change STAMP's defaults, and an old checkpoint must still compute what it computed."""
+    from dataclasses import fields
+
+    from stamp_ms.checkpoint import _format1_to_2, _format2_to_3
+    from stamp_ms.models import PolicyConfig, make_config
+
+    if old == 1:
+        format1_checkpoint(tmp_path / "old.pt", "stamp")
+        ck = _format1_to_2(torch.load(tmp_path / "old.pt", weights_only=True), tmp_path / "old.pt")
+    else:
+        ck = {"format": 2, "policy_config": older_config(make_config("stamp", "tiny"))}
+    config = _format2_to_3(ck)["policy_config"]
+    assert {f.name for f in fields(PolicyConfig)} - set(config) == set()
+    assert (config["time_index"], config["horizon_past"], config["teacher_decay"]) == ("absolute", 0, 0.95)
+
+
 @pytest.mark.parametrize("policy", ["stamp", "flowpolicy", "dp3"])
 def test_a_format2_checkpoint_migrates_exactly(tmp_path, policy):
     """Issue #23: format 2's teacher "ema" was the evaluation EMA and the policy's name chose its condition; format 3

@@ -94,7 +94,7 @@ def test_checkpoint_round_trip_and_exact_resume(small_dataset, tmp_path):
     assert (tmp_path / "full" / "latest.pt").stat().st_ino == written
     again = trainer(small_dataset, tmp_path / "full", steps=12)
     again.load(tmp_path / "full" / "latest.pt")  # a resume of a finished run: the file it loaded holds this state
-    again.save("latest.pt")
+    again.train(progress=False)
     assert (tmp_path / "full" / "latest.pt").stat().st_ino == written
     half = trainer(small_dataset, tmp_path / "half", steps=12)
     half.train(progress=False, stop_at=5)  # as if stopped after step 5: mid-epoch (3 steps each)
