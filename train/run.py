@@ -57,6 +57,9 @@ from stamp_ms.output_lock import exclusive_output
 from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec
 from train.trainer import TrainConfig, Trainer
 
+_STAMP = make_config("stamp")
+STAMP_TIME_INDEX = _STAMP.time_index if _STAMP.time_embedding else "none"  # --time-index's default: STAMP's own
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train/run.py", description=__doc__.split("\n\n")[0],
@@ -96,9 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-gating", action="store_true", help="fuse read-outs without the gate (f = r)")
     a.add_argument("--no-action-prior", action="store_true", help="no GRU over past actions")
     a.add_argument("--pyramid-variant", choices=["algorithm1", "window3"], default="algorithm1", help="the memory pyramid's update: the paper's Algorithm 1 or the 3-frame window variant")
-    a.add_argument("--time-index", choices=["absolute", "window", "none"], default="absolute",
+    a.add_argument("--time-index", choices=["absolute", "window", "none"], default=STAMP_TIME_INDEX,
                    help="stamp: the frames' time embedding indexes the episode step, or the step within the window; none: "
-                   "no time embedding, as the baselines")
+                   f"no time embedding, as the baselines (default {STAMP_TIME_INDEX})")
     a.add_argument("--teacher", choices=CHOICES["teacher"], help="stamp: consistency-FM teacher θ⁻ (default eval-ema, the "
                    "evaluation EMA; ema: an EMA of its own with --teacher-decay; stopgrad: the online weights without "
                    "gradient, as Consistency-FM; online: with gradient, as FlowPolicy trains, flowpolicy's default)")
@@ -134,7 +137,7 @@ def policy_config(args: argparse.Namespace) -> PolicyConfig:
         if args.teacher:
             overrides["teacher"] = args.teacher
     elif (args.history != 7 or args.no_pyramid or args.no_gating or args.no_action_prior or args.teacher
-          or args.time_index != "absolute" or any(v is not None for v in stamp_only.values())):
+          or args.time_index != STAMP_TIME_INDEX or any(v is not None for v in stamp_only.values())):
         raise StampError(f"--history/--no-pyramid/--no-gating/--no-action-prior/--teacher/--teacher-decay/--time-index/"
                          f"--inpaint-prob/--segment-weights are STAMP ablations; {args.policy} trains as its own repository "
                          "does (docs/baselines.md); --policy-set changes any field of any policy")

@@ -11,6 +11,7 @@ import pytest
 
 from stamp_ms.cpu_allocator import RESTARTED, SWITCH
 from stamp_ms.errors import StampError
+from stamp_ms.models import make_config
 from tests.conftest import REPO
 from train.run import build_parser, policy_config
 from train.trainer import TrainConfig
@@ -52,6 +53,8 @@ def test_options_build_each_policys_own_preset():
     stamp = policy_config(parse("--teacher", "stopgrad", "--time-index", "window", "--n-act", "4"))
     assert (stamp.teacher, stamp.time_index, stamp.n_action_steps) == ("stopgrad", "window", 4)
     assert policy_config(parse()).teacher == "eval-ema"
+    for policy in ("stamp", "flowpolicy", "dp3"):  # no option given: the preset itself, so a default changes in one place
+        assert policy_config(parse("--policy", policy, "--preset", "tiny")) == make_config(policy, "tiny"), policy
     for extra in (("--teacher", "ema"), ("--time-index", "window")):
         with pytest.raises(StampError, match="ablations"):
             policy_config(parse("--policy", "flowpolicy", *extra))
