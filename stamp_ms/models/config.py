@@ -161,7 +161,9 @@ _BASELINE: dict[str, Any] = dict(obs_horizon=2, past_actions=0, horizon_past=1, 
                                  inpaint_prob=0.0)
 POLICY_PRESETS: dict[str, dict[str, Any]] = {
     "stamp": {},
-    "flowpolicy": {**_BASELINE, "teacher": "online"},  # compute_loss: both branches are the online model, with grad
+    # compute_loss: both branches are the online model, with grad; Δt as its repository's `delta`, named here so that a
+    # change of STAMP's default (the diagnosis study, issue #23) leaves FlowPolicy as its repository trains it
+    "flowpolicy": {**_BASELINE, "teacher": "online", "cfm_delta_t": 1e-2},
     "dp3": {**_BASELINE, "generator": "ddim", "inference_steps": 10},
 }
 
