@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -66,7 +67,9 @@ def main() -> int:
     if args.command == "keep":
         if not (args.out / "study.toml").is_file():
             raise StampError(f"{args.out} holds no study.toml: give the --out folder of `train/study.py run`")
-        stages = plan_stages(load_study(args.out / "study.toml"), "cpu")
+        cfg = load_study(args.out / "study.toml")
+        check_keep_target(args.out, args.to, cfg.name)
+        stages = plan_stages(cfg, "cpu")
         kept = keep_finished(stages, args.out, args.to)
         size = sum(f.stat().st_size for f in args.to.rglob("*") if f.is_file())
         print(f"kept {len(kept)} of {len(stages)} stages (their records and small outputs; no checkpoints or datasets): "
@@ -76,11 +79,33 @@ def main() -> int:
         raise StampError("--num-cpus and --dashboard apply to the local Ray; a cluster's are set by `ray start` "
                          "(its dashboard is on the head node, port 8265)")
     cfg = load_study(args.study)
+    if (held := held_study_name(args.out)) not in (None, cfg.name):
+        raise StampError(f"--out {args.out} holds study {held!r} (its study.toml), not {cfg.name!r}: a study folder holds one "
+                         "study; give another --out")
     check_task_names(cfg, args.study)
     plan_stages(cfg, "cpu")  # every stage's options through its program's parser, before Ray starts or a file is written
     args.out.mkdir(parents=True, exist_ok=True)
     with exclusive_output(args.out / "study", "a study driver"):
         return run_study(cfg, args)
+
+
+def held_study_name(folder: Path) -> str | None:
+    """The [study] name of FOLDER/study.toml; None where it holds none, or one that does not parse."""
+    try:
+        return tomllib.loads((folder / "study.toml").read_text())["study"]["name"]
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, KeyError, TypeError):
+        return None
+
+
+def check_keep_target(out: Path, to: Path, name: str) -> None:
+    """`keep` writes into a new or empty folder, or brings up to date an earlier keep of the same study; never into the
+    study folder itself, nor over another study's records or other files."""
+    if to.resolve() == out.resolve() or out.resolve() in to.resolve().parents:
+        raise StampError(f"--to {to} is the study folder {out} or inside it: give a folder outside it")
+    if to.is_dir() and any(to.iterdir()) and (held := held_study_name(to)) != name:
+        what = f"study {held!r}" if held else "files of something else"
+        raise StampError(f"--to {to} holds {what}, not study {name!r}; nothing was copied: give a new or empty folder (or an "
+                         "earlier keep of this same study, which is brought up to date)")
 
 
 def start_ray(args: argparse.Namespace) -> list[dict[str, float]]:

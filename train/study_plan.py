@@ -24,6 +24,7 @@ import difflib
 import importlib
 import io
 import json
+import re
 import shlex
 import tomllib
 from dataclasses import dataclass, field
@@ -145,7 +146,14 @@ def load_study(path: str | Path) -> StudyConfig:
         raise StampError(f"study file {path} does not exist (the shipped ones are in studies/)") from None
     except tomllib.TOMLDecodeError as e:
         raise StampError(f"{path} is not valid TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise StampError(f"{path} is not a UTF-8 text file: give a study file (TOML)") from None
+    except OSError as e:
+        raise StampError(f"cannot read study file {path}: {e.strerror or e}") from None
     head = raw.get("study", {})
+    if not isinstance(raw.get("groups", []), list) or not all(isinstance(g, dict) for g in raw.get("groups", [])):
+        raise StampError(f"{path}: groups must be tables written [[groups]] (two brackets), one per group")
+    _check_types(path, head, raw.get("groups", []))
     _refuse_unknown(path, "", set(raw), {"study", "groups", "collect", "train", "eval", "variants"})
     _refuse_unknown(path, "[study]", set(head), STUDY_KEYS)
     for g in raw.get("groups", []):
@@ -179,7 +187,33 @@ def load_study(path: str | Path) -> StudyConfig:
         raise StampError(f"{path}: [collect] needs episodes (the demos per task)")
     if len(set(cfg.tasks)) != len(cfg.tasks) or len({g.name for g in groups}) != len(groups):
         raise StampError(f"{path}: a task or a group name is listed twice")
+    if len(set(cfg.policies)) != len(cfg.policies) or len(set(cfg.seeds)) != len(cfg.seeds):
+        raise StampError(f"{path}: a policy or a seed is listed twice in [study] (two runs would share one folder)")
+    unsafe = [n for n in [*cfg.policies, *cfg.variants] if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", n)]
+    if unsafe:
+        raise StampError(f"{path}: policy or variant names {unsafe} are not file-name-safe words (letters, digits, . _ -, "
+                         "not starting with a dot): each names its runs' folder")
     return cfg
+
+
+def _check_types(path: Path, head: dict[str, Any], groups: list[dict[str, Any]]) -> None:
+    """The [study] and [[groups]] values of the types they are read as, so that a string where a list belongs (tasks =
+    "reach") is named, not read letter by letter, and a float seed is not rounded."""
+    def want(where: str, value: Any, kind: type, many: bool) -> None:
+        ok = lambda v: isinstance(v, kind) and not isinstance(v, bool)
+        if not (isinstance(value, list) and all(map(ok, value)) if many else ok(value)):
+            noun = {int: "integer", str: "string"}[kind]
+            what = f"a list of {noun}s" if many else f"{'an' if noun[0] == 'i' else 'a'} {noun}"
+            raise StampError(f"{path}: {where} must be {what}, got {value!r}")
+
+    for key, kind, many in (("policies", str, True), ("seeds", int, True), ("retries", int, False), ("name", str, False),
+                            ("description", str, False), ("budget", str, False), ("device", str, False)):
+        if key in head:
+            want(f"[study] {key}", head[key], kind, many)
+    for g in groups:
+        for key, kind, many in (("name", str, False), ("suite", str, False), ("tasks", str, True)):
+            if key in g:
+                want(f"[[groups]] {key}", g[key], kind, many)
 
 
 def _refuse_unknown(path: Path, where: str, keys: set[str], known: set[str]) -> None:

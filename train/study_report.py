@@ -102,6 +102,8 @@ def mean_std(values: list[float]) -> tuple[float, float | None]:
 
 def cell_text(cells: list[Cell], metric: str) -> str:
     per_seed = seed_means(cells, metric)
+    if per_seed is None and cells and all(not c.problem and not c.evaluations for c in cells) and metric == "paper_style":
+        return "— (no rollouts in training)"  # a study that measures held-out error while training (stamp-diagnosis.toml)
     if per_seed is None:
         return f"incomplete ({sum(c.value(metric) is None for c in cells)} of {len(cells)} runs without a number)"
     m, sd = mean_std(per_seed)
@@ -155,7 +157,8 @@ def render(cfg: StudyConfig, cells: list[Cell], compute: str = "") -> tuple[str,
     def csv_row(level: str, group: str, suite: str, task: str, policy: str, cs: list[Cell], paper: tuple[float, float] | None) -> None:
         stats = []
         for m in METRICS:
-            per = seed_means(cs, m) if level == "group" else ([c.value(m) for c in cs] if all(not c.problem for c in cs) else None)
+            values = [c.value(m) for c in cs]
+            per = seed_means(cs, m) if level == "group" else (values if all(v is not None for v in values) else None)
             mean, sd = mean_std(per) if per else ("", "")
             stats += [round(mean, 2) if per else "", round(sd, 2) if sd not in ("", None) else ""]
         d = next((c for c in cs if not c.problem), None)

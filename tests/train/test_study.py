@@ -112,6 +112,35 @@ def test_a_study_file_mistake_is_refused_not_ignored(tmp_path, edit, message):
         plan_stages(load_study(bad), "cpu")
 
 
+@pytest.mark.parametrize("edit, message", [
+    (('policies = ["stamp", "dp3"]', 'policies = ["stamp", "stamp"]'), "a policy or a seed is listed twice"),
+    (("seeds = [0]", "seeds = [0, 0]"), "a policy or a seed is listed twice"),
+    (("seeds = [0]", "seeds = [0.5]"), r"\[study\] seeds must be a list of integers, got \[0.5\]"),
+    (("seeds = [0]", 'seeds = ["a"]'), r"\[study\] seeds must be a list of integers"),
+    (("retries = 1", 'retries = "two"'), r"\[study\] retries must be an integer, got 'two'"),
+    (('policies = ["stamp", "dp3"]', 'policies = "stamp"'), r"\[study\] policies must be a list of strings, got 'stamp'"),
+    (('tasks = ["button-press"]', 'tasks = "button-press"'), r"\[\[groups\]\] tasks must be a list of strings"),
+    (("[[groups]]", "[groups]"), r"groups must be tables written \[\[groups\]\]"),
+    (('policies = ["stamp", "dp3"]', 'policies = ["stamp", ".."]\n[variants.".."]\npolicy = "dp3"'), "not file-name-safe"),
+    (('policies = ["stamp", "dp3"]', 'policies = ["stamp", "a/b"]\n[variants."a/b"]\npolicy = "dp3"'), "not file-name-safe"),
+])
+def test_a_study_file_of_wrong_types_or_unsafe_names_is_refused(tmp_path, edit, message):
+    """A value of the wrong type is named rather than read letter by letter or rounded, and a run folder never leaves
+    --out (a variant's name is a folder name)."""
+    assert edit[0] in SMOKE.read_text()
+    bad = tmp_path / "bad.toml"
+    text = SMOKE.read_text().replace(*edit, 1)
+    if "[variants" in edit[1]:  # a [variants] table goes after the [study] table's keys: move it to the end
+        head, variant = edit[1].split("\n", 1)
+        text = SMOKE.read_text().replace(edit[0], head, 1) + "\n" + variant + "\n"
+    bad.write_text(text)
+    with pytest.raises(StampError, match=message):
+        load_study(bad)
+    bad.write_bytes(b"\xff\xfe[study]")
+    with pytest.raises(StampError, match="is not a UTF-8 text file"):
+        load_study(bad)
+
+
 def fake_finished_training(out: Path, stage, collect_finished: str = "t0") -> None:
     """The records and outputs a finished train stage leaves (the checkpoint's content is not read)."""
     run = out / stage.argv[stage.argv.index("--out") + 1]
@@ -135,6 +164,17 @@ def test_a_misspelt_task_or_key_is_refused_before_anything_runs(tmp_path):
     r = study_cli("run", key, "--out", tmp_path / "out")
     assert r.returncode == 2 and "[train] bacth-size (did you mean batch-size?)" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+
+
+def test_a_folder_of_another_study_is_refused_before_anything_runs(tmp_path):
+    """A study folder holds one study: --out of another name is refused, nothing in it touched (the same study with an
+    edited file goes on; its older file is kept beside, dated)."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "study.toml").write_text(Path(REPO, "studies", "cpu.toml").read_text())
+    r = study_cli("run", SMOKE, "--out", out)
+    assert r.returncode == 2 and "holds study 'cpu' (its study.toml), not 'cpu-smoke'" in r.stderr, r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["study.toml"]
 
 
 def test_done_means_same_settings_same_inputs_and_valid_outputs(tmp_path):
@@ -181,6 +221,17 @@ def test_table_i_averages_tasks_per_seed_and_never_over_holes(tmp_path):
     assert "| MetaWorld Easy | stamp | 2 × 2 | incomplete (1 of 4 runs without a number) |" in md
     assert "| MetaWorld Easy | button-press | stamp | 1 of 2 | seed 0 changed: train (done before with other settings) |" in md
     assert "group,MetaWorld Easy,metaworld,,stamp,2,2,3,,,,," in rows
+
+
+def test_a_study_without_rollouts_in_training_has_a_report(tmp_path):
+    """The diagnosis trains without rollouts (held-out MSE instead): its runs have a final number and no paper-style one,
+    which the report says, rather than calling the runs incomplete or failing."""
+    cfg = load_study(SMOKE)
+    cells = [Cell("MetaWorld Easy", "metaworld", t, p, s, final_ema=0.25, final_episodes=20) for g in cfg.groups for t in g.tasks
+             for p in cfg.policies for s in cfg.seeds]
+    md, rows = render(cfg, cells)
+    assert f"| MetaWorld Easy | {cfg.policies[0]} | " in md and "— (no rollouts in training) | 25.0 |" in md
+    assert "incomplete" not in md and f"task,MetaWorld Easy,metaworld,{cfg.groups[0].tasks[0]},{cfg.policies[0]}," in rows
 
 
 def test_a_stage_is_the_command_a_user_would_type():
@@ -285,6 +336,16 @@ def test_a_kept_study_continues_without_its_checkpoints(finished_study, tmp_path
     assert r.returncode == 0 and "kept 5 of 10 stages" in r.stdout, r.stdout + r.stderr
     kept = tmp_path / "kept"
     assert not list(kept.rglob("*.pt")) and not list(kept.rglob("*.h5")) and not (kept / "logs").exists()
+    r = study_cli("keep", done_out, "--to", kept)  # an earlier keep of the same study: brought up to date
+    assert r.returncode == 0 and "kept 5 of 10 stages" in r.stdout, r.stdout + r.stderr
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "study.toml").write_text(Path(REPO, "studies", "cpu.toml").read_text())
+    for to, message in ((done_out, "is the study folder"), (done_out / "kept", "is the study folder"),
+                        (other, "holds study 'cpu', not study 'cpu-smoke'")):
+        r = study_cli("keep", done_out, "--to", to)
+        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert sorted(p.name for p in other.iterdir()) == ["study.toml"] and not (done_out / "kept").exists()
     out = tmp_path / "again"
     shutil.copytree(kept, out)
     stages = {s.id: s for s in plan_stages(load_study(out / "study.toml"), "cpu")}
