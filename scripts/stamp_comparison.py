@@ -20,7 +20,7 @@ from pathlib import Path
 from stamp_ms.cli import run_main
 from stamp_ms.errors import StampError
 from train.study_plan import StudyConfig, parse_argv, plan_stages, run_key
-from train.study_rules import Run, Runs, complete, mean_sd, plot_held_out_curves, pooled, rule_report_main, success_drop
+from train.study_rules import Run, Runs, complete, held_out_curves_png, mean_sd, pooled, rule_report_main, success_drop
 
 POLICIES = ("STAMP", "FlowPolicy", "DP3")
 OWN, EQUAL = "own settings", "equal settings (the cpu study's Δt 0.1)"
@@ -110,10 +110,15 @@ def tables(runs: Runs, cfg: StudyConfig, commit: str) -> str:
     return "\n".join(lines)
 
 
-def figures(runs: Runs, cfg: StudyConfig, folder: Path) -> list[Path]:
-    plot_held_out_curves(runs, cfg, folder / "curves.png", list(cfg.policies), "STAMP, FlowPolicy and DP3 on tasks the diagnosis did not use")
-    return [folder / "curves.png"]
+def figures(runs: Runs, cfg: StudyConfig, folder: Path) -> dict[Path, bytes]:
+    return {folder / "curves.png": held_out_curves_png(runs, cfg, list(cfg.policies),
+                                                       "STAMP, FlowPolicy and DP3 on tasks the diagnosis did not use")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line, on a folder of the study stamp-comparison only; `argv` lets tests run it in-process (None: sys.argv)."""
+    return rule_report_main(__doc__, "stamp-comparison", tables, (START, END), figures, argv=argv)
 
 
 if __name__ == "__main__":
-    run_main(lambda: rule_report_main(__doc__, tables, (START, END), figures))
+    run_main(main)

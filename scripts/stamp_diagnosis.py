@@ -29,9 +29,9 @@ from train.study_rules import (
     Run,
     Runs,
     complete,
+    held_out_curves_png,
     mean_sd,
     paired_gap,
-    plot_held_out_curves,
     pooled,
     rule_report_main,
     success_drop,
@@ -149,10 +149,9 @@ def tables(runs: Runs, cfg: StudyConfig, commit: str) -> str:
     return "\n".join(lines)
 
 
-def figures(runs: Runs, cfg: StudyConfig, folder: Path) -> list[Path]:
-    plot_held_out_curves(runs, cfg, folder / "ladder.png", LADDER, "STAMP diagnosis: the ladder from FlowPolicy (r00) to STAMP (r11)")
-    plot_held_out_curves(runs, cfg, folder / "teacher.png", list(TEACHERS) + list(TIMES)[1:], "STAMP: teacher, Δt and time index")
-    return [folder / "ladder.png", folder / "teacher.png"]
+def figures(runs: Runs, cfg: StudyConfig, folder: Path) -> dict[Path, bytes]:
+    return {folder / "ladder.png": held_out_curves_png(runs, cfg, LADDER, "STAMP diagnosis: the ladder from FlowPolicy (r00) to STAMP (r11)"),
+            folder / "teacher.png": held_out_curves_png(runs, cfg, list(TEACHERS) + list(TIMES)[1:], "STAMP: teacher, Δt and time index")}
 
 
 def variant_options(cfg: StudyConfig, variant: str) -> dict[str, Any]:
@@ -249,7 +248,15 @@ def _toml(value: Any) -> str:
     raise TypeError(f"a study file holds no {type(value).__name__} value ({value!r})")
 
 
+COMPARISON_STUDY = FileFromRule("comparison-study", "write the comparison's study file (studies/stamp-comparison.toml) with "
+                                "STAMP at the options the rule chose; refused while the rule is pending, and never over an "
+                                "existing file", comparison_study)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line, on a folder of the study stamp-diagnosis only; `argv` lets tests run it in-process (None: sys.argv)."""
+    return rule_report_main(__doc__, "stamp-diagnosis", tables, (START, END), figures, files=(COMPARISON_STUDY,), argv=argv)
+
+
 if __name__ == "__main__":
-    run_main(lambda: rule_report_main(__doc__, tables, (START, END), figures, files=(FileFromRule(
-        "comparison-study", "write the comparison's study file (studies/stamp-comparison.toml) with STAMP at the options "
-        "the rule chose; refused while the rule is pending, and never over an existing file", comparison_study),)))
+    run_main(main)

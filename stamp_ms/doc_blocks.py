@@ -4,8 +4,9 @@ from __future__ import annotations
 
 
 def fill_block(doc: str, start: str, end: str, body: str) -> str | None:
-    """`doc` with the text between `start` and `end` (the first of each) replaced by `body`; None without both markers."""
-    if start not in doc or end not in doc:
+    """`doc` with the text between `start` and the first `end` after it replaced by `body`; None without a start marker
+    followed by an end marker (missing or swapped markers: the caller names them)."""
+    before, found, rest = doc.partition(start)
+    if not found or end not in rest:
         return None
-    before, rest = doc.split(start, 1)
     return f"{before}{start}\n{body}\n{end}{rest.split(end, 1)[1]}"

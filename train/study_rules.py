@@ -5,20 +5,24 @@ Per run the rule reads the held-out action-MSE curve (results.json) and the fina
 standard errors) and by their MSE paired over (task, seed): runs with the same task and seed share demos
 and initial noise, so the per-pair gap is the fair comparison. The STAMP diagnosis and the comparison on
 new tasks (docs/results/stamp-*.md) declare their rules in these terms; the stretch study uses the same
-success test. `plot_held_out_curves` draws the curves the rules read.
+success test. `held_out_curves_png` draws the curves the rules read.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import json
 import math
+import os
+import stat
 import statistics
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
-from stamp_ms.atomic_files import write_text_atomic, write_text_new
+from stamp_ms.atomic_files import atomic_path, write_failure, write_text_new
+from stamp_ms.cli import ExistingPath, OutputPath, input_dir, output_dir
 from stamp_ms.doc_blocks import fill_block
 from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
@@ -50,19 +54,96 @@ Runs = dict[str, list[Run]]  # variant -> its runs
 
 
 def read_runs(out: Path, cfg: StudyConfig) -> Runs:
-    """Every planned run of the study folder `out` by variant, finished or not (an unfinished one is incomplete)."""
+    """Every planned run of the study folder `out` by variant, finished or not (an unfinished one is incomplete). A
+    results.json or eval.json that is there but unreadable, or holds what its stage never writes, is an error naming
+    it: read as missing (study_stages.read_json) or as it is, it would show a broken run as pending or count nonsense."""
     runs: Runs = {v: [] for v in cfg.policies}
     for suite, task in cfg.tasks:
         for variant in cfg.policies:
             for seed in cfg.seeds:
                 folder = out / run_dir(suite, task, variant, seed)
+                this = {"suite": suite, "policy": cfg.arm(variant)[0], "seed": seed}  # its "task" is the env's id
                 r = Run(variant, task, seed)
-                r.curve = [(h["step"], h["val_action_mse"]) for h in read_json(folder / "results.json").get("held_out", [])]
-                ev = read_json(folder / "eval.json")
-                if ev.get("complete"):
-                    r.successes, r.episodes = ev["successes"], ev["episodes"]
+                for name, stage in (("results.json", "train"), ("eval.json", "eval")):
+                    try:
+                        if (record := _record(folder / name, this)) is not None:
+                            (_read_results if stage == "train" else _read_eval)(record, r)
+                    except _BadRecord as e:
+                        raise StampError(f"{folder / name}: {e}; remove it and rerun its {stage} stage "
+                                         f"(train/study.py run {out / 'study.toml'} --out {out})") from None
                 runs[variant].append(r)
     return runs
+
+
+class _BadRecord(Exception):
+    """What is wrong with a run's record; read_runs adds its path and what to do."""
+
+
+_MISSING = object()
+
+
+def _record(path: Path, this: dict[str, Any]) -> dict[str, Any] | None:
+    """The JSON object in `path`; None where there is no file (its stage has not run yet). One that names another run
+    (a suite, policy or seed of its own) is refused: it was copied from elsewhere."""
+    try:
+        data = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise _BadRecord(f"cannot be read ({e.strerror or e})") from None
+    except ValueError as e:  # also bytes that are not UTF-8
+        raise _BadRecord(f"is not valid JSON (cut short?): {e}") from None
+    if not isinstance(data, dict):
+        raise _BadRecord(f"holds {_show(data)}, not the JSON object its stage writes")
+    for key, want in this.items():
+        if key in data and data[key] != want:
+            raise _BadRecord(f"is the record of {key} {_show(data[key])}, not of this run's {_show(want)}")
+    return data
+
+
+def _read_results(results: dict[str, Any], r: Run) -> None:
+    """results.json's held-out MSE curve into `r`: at least one evaluation, at increasing steps, each a finite MSE >= 0."""
+    held = _field(results, "held_out", lambda v: isinstance(v, list) and bool(v), "a list of held-out evaluations")
+    for i, h in enumerate(held):
+        where = f"held_out[{i}]"
+        if not isinstance(h, dict):
+            raise _BadRecord(f"{where} is {_show(h)}, not an object with step and val_action_mse")
+        after = r.curve[-1][0] if r.curve else -1
+        step = _field(h, "step", lambda v: _whole(v) and v > after, f"a whole number above {after}", where)
+        mse = _field(h, "val_action_mse", lambda v: _number(v) and math.isfinite(v) and v >= 0, "a finite number >= 0", where)
+        r.curve.append((step, float(mse)))
+
+
+def _read_eval(ev: dict[str, Any], r: Run) -> None:
+    """eval.json's successes into `r` where the evaluation is complete (a partial one says "complete": false)."""
+    if _field(ev, "complete", lambda v: isinstance(v, bool), "true or false"):
+        r.episodes = _field(ev, "episodes", lambda v: _whole(v) and v >= 1, "a whole number >= 1")
+        r.successes = _field(ev, "successes", lambda v: _whole(v) and 0 <= v <= r.episodes,
+                             f"a whole number from 0 to its {r.episodes} episodes")
+
+
+def _field(obj: dict[str, Any], key: str, ok: Callable[[Any], bool], expected: str, where: str = "") -> Any:
+    """obj[key], where `ok` accepts it."""
+    name = f"{where}.{key}" if where else key
+    if (v := obj.get(key, _MISSING)) is _MISSING:
+        raise _BadRecord(f"{name} is missing ({expected} expected)")
+    if not ok(v):
+        raise _BadRecord(f"{name} is {_show(v)}, not {expected}")
+    return v
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)  # JSON's true is no number
+
+
+def _whole(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _show(v: Any) -> str:
+    """A JSON value as the file spells it, cut to a readable length."""
+    text = json.dumps(v)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def complete(runs: list[Run]) -> bool:
@@ -95,8 +176,9 @@ def paired_gap(a: list[Run], b: list[Run]) -> tuple[float, float]:
     return statistics.fmean(gaps), statistics.stdev(gaps) / math.sqrt(len(gaps)) if len(gaps) > 1 else math.inf
 
 
-def plot_held_out_curves(runs: Runs, cfg: StudyConfig, path: Path, variants: list[str], title: str) -> None:
-    """Per task, the mean over seeds of each variant's held-out MSE curve (log scale), one panel per task."""
+def held_out_curves_png(runs: Runs, cfg: StudyConfig, variants: list[str], title: str) -> bytes:
+    """Per task, the mean over seeds of each variant's held-out MSE curve (log scale), one panel per task, as PNG bytes:
+    a report draws its figures before it writes any output, so that a refused one writes none."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,9 +199,10 @@ def plot_held_out_curves(runs: Runs, cfg: StudyConfig, path: Path, variants: lis
     axes[0][0].legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=110)
     plt.close(fig)
+    return png.getvalue()
 
 
 def compute_spent(out: Path, cfg: StudyConfig) -> str:
@@ -149,45 +232,121 @@ class FileFromRule:
     text: Callable[[Runs, StudyConfig], str]
 
 
+class NewFile(OutputPath):
+    """A file to create where none is (one there may be a study already under way): OutputPath's checks, then that."""
+
+    role = "new"
+
+    def check(self, p: Path, text: str) -> None:
+        super().check(p, text)
+        if p.exists() or p.is_symlink():
+            raise argparse.ArgumentTypeError(f"{text} exists and was left as it is: remove it first, or give another path")
+
+
+class ReplaceableFile(ExistingPath):
+    """A file to rewrite: it exists and can be read (ExistingPath), and its folder takes the new version, which is
+    renamed into place."""
+
+    def check(self, p: Path, text: str) -> None:
+        super().check(p, text)
+        if not os.access(p.absolute().parent, os.W_OK | os.X_OK):
+            raise argparse.ArgumentTypeError(f"{p.absolute().parent} is not writable, so {text} cannot be replaced")
+
+
+new_file, replaceable_file = NewFile("file"), ReplaceableFile("file")
+
+
 def write_new_file(path: Path, text: str) -> None:
-    """Write `text` to `path` whole, refusing a file that exists (it may be a study already under way)."""
+    """Write `text` to `path` whole, refusing what new_file refuses: a file that exists (it may be a study already
+    under way), a folder, a path under a file or in a folder that cannot be written."""
+    try:
+        new_file.check(path, str(path))
+    except argparse.ArgumentTypeError as e:
+        raise StampError(str(e)) from None
     try:
         write_text_new(path, text)
-    except FileExistsError:
+    except FileExistsError:  # made since the check
         raise StampError(f"{path} exists and was left as it is: remove it first, or give another path") from None
+    except OSError as e:
+        raise StampError(write_failure(path, e, "nothing was written there", "run this again")) from e
 
 
-def rule_report_main(doc: str, tables: Callable[[Runs, StudyConfig, str], str], markers: tuple[str, str],
-                     figures: Callable[[Runs, StudyConfig, Path], list[Path]], files: tuple[FileFromRule, ...] = ()) -> int:
-    """The command line of a rule's report script (`doc`: its docstring): print the tables of a study folder, put
-    them between the markers of --markdown, draw the figures into --figures, and write each of `files`."""
+def replace_file(path: Path, data: bytes) -> None:
+    """Write `data` to `path` whole (atomic_path), keeping the mode of the file it replaces: the renamed temporary
+    file would otherwise bring the umask's (a read-only doc came back writable)."""
+    try:
+        mode = stat.S_IMODE(path.stat().st_mode) if path.is_file() else None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(data)
+            if mode is not None:
+                tmp.chmod(mode)
+    except OSError as e:
+        raise StampError(write_failure(path, e, "it was left as it was", "run this again")) from e
+
+
+def read_study(out: Path, name: str) -> StudyConfig:
+    """The study of the folder `out`, which must be the study `name` whose rule a script applies: another study's runs
+    would read as "pending", or fail on a variant it lacks."""
+    study_file = out / "study.toml"
+    if not study_file.is_file():
+        raise StampError(f"{out} holds no study.toml: give the --out folder of train/study.py run")
+    cfg = load_study(study_file)
+    if cfg.name != name:
+        raise StampError(f"{study_file} holds the study {cfg.name!r}, but this script reads the study {name!r}: give the "
+                         f"--out folder of train/study.py run studies/{name}.toml")
+    return cfg
+
+
+def filled_doc(path: Path, markers: tuple[str, str], text: str) -> bytes:
+    """The doc at `path` with `text` between its markers, checked before any output is written."""
+    try:
+        doc = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise StampError(f"{path} is not UTF-8 text ({e.reason} at byte {e.start}): give the markdown doc to fill") from None
+    except OSError as e:
+        raise StampError(f"{path} cannot be read ({e.strerror or e})") from None
+    filled = fill_block(doc, *markers, text)
+    if filled is None:
+        raise StampError(f"{path} lacks the markers {markers[0]} ... {markers[1]} (the start marker, then the end one): "
+                         "add them where the tables go")
+    return filled.encode("utf-8")
+
+
+def report_parser(doc: str, files: tuple[FileFromRule, ...] = ()) -> argparse.ArgumentParser:
+    """A rule's report script's options (`doc`: its docstring); each path is checked while parsing."""
     p = argparse.ArgumentParser(description=doc.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=doc.split("\n\n", 1)[1])
-    p.add_argument("out", type=Path, help="the study's folder (train/study.py run ... --out)")
-    p.add_argument("--markdown", type=Path, help="replace the tables between the markers of this doc")
-    p.add_argument("--figures", type=Path, help="write the figures (PNG) into this folder")
+    p.add_argument("out", type=input_dir, help="the study's folder (train/study.py run ... --out)")
+    p.add_argument("--markdown", type=replaceable_file, help="replace the tables between the markers of this doc")
+    p.add_argument("--figures", type=output_dir, help="write the figures (PNG) into this folder")
     for f in files:
-        p.add_argument("--" + f.flag, type=Path, metavar="PATH", help=f.help)
-    args = p.parse_args()
-    study_file = args.out / "study.toml"
-    if not study_file.is_file():
-        print(f"error: {args.out} holds no study.toml: give the --out folder of train/study.py run", file=sys.stderr)
-        return 2
-    cfg = load_study(study_file)
+        p.add_argument("--" + f.flag, type=new_file, metavar="PATH", help=f.help)
+    return p
+
+
+def rule_report_main(doc: str, study: str, tables: Callable[[Runs, StudyConfig, str], str], markers: tuple[str, str],
+                     figures: Callable[[Runs, StudyConfig, Path], dict[Path, bytes]], files: tuple[FileFromRule, ...] = (),
+                     argv: list[str] | None = None) -> int:
+    """The command line of the report script of the study named `study` (`doc`: its docstring): print the tables of a
+    study folder, put them between the markers of --markdown, draw the figures (path -> PNG) into --figures, and
+    write each of `files`. Every output is made and checked before the first is written: a refused report writes
+    nothing."""
+    args = report_parser(doc, files).parse_args(argv)
+    cfg = read_study(args.out, study)
     runs = read_runs(args.out, cfg)
     text = tables(runs, cfg, ", ".join(stage_commits(args.out)) or "none finished") + "\n\n" + compute_spent(args.out, cfg)
+    outputs = {args.markdown: filled_doc(args.markdown, markers, text)} if args.markdown else {}
+    new = {path: f.text(runs, cfg) for f in files if (path := getattr(args, f.flag.replace("-", "_"))) is not None}
+    for path, png in (figures(runs, cfg, args.figures) if args.figures else {}).items():
+        if path.is_dir():
+            raise StampError(f"{path} is a folder, so the figure cannot be written there: remove it or give another --figures")
+        outputs[path] = png
     print(text)
-    if args.figures:
-        print("wrote " + ", ".join(str(f) for f in figures(runs, cfg, args.figures)))
-    if args.markdown:
-        filled = fill_block(args.markdown.read_text(), *markers, text)
-        if filled is None:
-            print(f"error: {args.markdown} lacks the markers {markers[0]} ... {markers[1]}", file=sys.stderr)
-            return 2
-        write_text_atomic(args.markdown, filled)
-        print(f"wrote {args.markdown}")
-    for f in files:
-        if (path := getattr(args, f.flag.replace("-", "_"))) is not None:
-            write_new_file(path, f.text(runs, cfg))
-            print(f"wrote {path}")
+    for path, data in outputs.items():
+        replace_file(path, data)
+        print(f"wrote {path}")
+    for path, body in new.items():
+        write_new_file(path, body)
+        print(f"wrote {path}")
     return 0

@@ -75,16 +75,23 @@ def test_headline():
     assert comp.headline(["above", "within noise"]) == "yes: below neither baseline"
 
 
-def test_the_script_reads_a_study_folder(tmp_path):
-    (tmp_path / "study.toml").write_text('[study]\npolicies = ["stamp", "flowpolicy", "dp3"]\nseeds = [0, 1]\n'
-                                         '[[groups]]\nname = "g"\nsuite = "metaworld"\ntasks = ["dial-turn"]\n[collect]\nepisodes = 10\n'
-                                         '[train]\ncfm-delta-t = 0.1\n')
+STUDY = ('[study]\nname = "stamp-comparison"\npolicies = ["stamp", "flowpolicy", "dp3"]\nseeds = [0, 1]\n'
+         '[[groups]]\nname = "g"\nsuite = "metaworld"\ntasks = ["dial-turn"]\n[collect]\nepisodes = 10\n[train]\ncfm-delta-t = 0.1\n')
+
+
+def _study_folder(tmp_path: Path) -> None:
+    """A comparison on dial-turn with STAMP's and FlowPolicy's runs finished."""
+    (tmp_path / "study.toml").write_text(STUDY)
     for v, k in (("stamp", 12), ("flowpolicy", 3)):
         for seed, extra in ((0, 0), (1, 2)):
             run = tmp_path / "runs" / "metaworld" / "dial-turn" / v / f"seed{seed}"
             run.mkdir(parents=True)
             (run / "results.json").write_text(json.dumps({"held_out": [{"step": 290, "epoch": 10, "val_action_mse": 0.2}]}))
             (run / "eval.json").write_text(json.dumps({"complete": True, "successes": k + extra, "episodes": 20}))
+
+
+def test_the_script_reads_a_study_folder(tmp_path):
+    _study_folder(tmp_path)
     doc = tmp_path / "doc.md"
     doc.write_text(f"head\n{comp.START}\nold\n{comp.END}\n")
     r = subprocess.run([sys.executable, "scripts/stamp_comparison.py", str(tmp_path), "--markdown", str(doc)], cwd=REPO,
@@ -93,3 +100,23 @@ def test_the_script_reads_a_study_folder(tmp_path):
     text = doc.read_text()
     assert "old" not in text and "| STAMP (stamp) | 65.0 ± 7.1 (26/40) | 65.0 ± 7.1 (26/40) | 0.2000 ± 0.0000 | 2 of 2 |" in text
     assert "**STAMP against FlowPolicy:** above · **STAMP against DP3:** pending" in text
+
+
+def test_a_folder_of_another_study_is_refused(tmp_path):
+    _study_folder(tmp_path)
+    (tmp_path / "study.toml").write_text(STUDY.replace('"stamp-comparison"', '"cpu-smoke"'))  # refused before, but as Δt 0.01
+    with pytest.raises(StampError, match="holds the study 'cpu-smoke', but this script reads the study 'stamp-comparison'"):
+        comp.main([str(tmp_path)])
+
+
+def test_a_cut_short_record_is_an_error_naming_it_not_a_pending_run(tmp_path):
+    _study_folder(tmp_path)
+    bad = tmp_path / "runs" / "metaworld" / "dial-turn" / "flowpolicy" / "seed1" / "results.json"
+    bad.write_text('{"held_out": [{"step": 290, "epo')  # rc 0 and "pending" before
+    doc = tmp_path / "doc.md"
+    doc.write_text(f"{comp.START}\nold\n{comp.END}\n")
+    r = subprocess.run([sys.executable, "scripts/stamp_comparison.py", str(tmp_path), "--markdown", str(doc)], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stdout == "" and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"error: {bad}: is not valid JSON (cut short?)") and "rerun its train stage" in r.stderr
+    assert "old" in doc.read_text()

@@ -231,6 +231,105 @@ def test_the_script_reads_a_study_folder_and_writes_between_the_markers(tmp_path
     r = subprocess.run([sys.executable, "scripts/stamp_diagnosis.py", str(tmp_path), "--comparison-study", str(study)],
                        cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "the diagnosis has not chosen" in r.stderr and not study.exists()
-    r = subprocess.run([sys.executable, "scripts/stamp_diagnosis.py", str(tmp_path / "nowhere")], cwd=REPO,
+    (tmp_path / "empty").mkdir()
+    r = subprocess.run([sys.executable, "scripts/stamp_diagnosis.py", str(tmp_path / "empty")], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "holds no study.toml" in r.stderr
+
+
+def _study_folder(tmp_path: Path, finished: bool = False) -> Path:
+    """A diagnosis study folder: every run finished with the same numbers (the rule then chooses), or plate-slide's
+    r00 and r01 only."""
+    cfg = _cfg()
+    out = tmp_path / "study"
+    out.mkdir()
+    (out / "study.toml").write_text(cfg.source)
+    for task in [t for _, t in cfg.tasks] if finished else ["plate-slide"]:
+        for v in cfg.policies if finished else ["r00-flowpolicy", "r01-stamp-path"]:
+            for seed in cfg.seeds:
+                run = out / "runs" / "metaworld" / task / v / f"seed{seed}"
+                run.mkdir(parents=True)
+                (run / "results.json").write_text(json.dumps({"held_out": [{"step": 290, "epoch": 10, "val_action_mse": 0.2}]}))
+                (run / "eval.json").write_text(json.dumps({"complete": True, "successes": 7, "episodes": 20}))
+    return out
+
+
+def _doc(tmp_path: Path, text: str | None = None) -> Path:
+    doc = tmp_path / "doc.md"
+    doc.write_text(f"head\n{diag.START}\nold\n{diag.END}\ntail\n" if text is None else text)
+    return doc
+
+
+def test_a_refused_report_writes_nothing(tmp_path):
+    """Every output is made and checked before the first is written: no figure from a report refused afterwards."""
+    fig, new, doc = tmp_path / "fig", tmp_path / "cmp.toml", _doc(tmp_path)
+    with pytest.raises(diag.StampError, match="the diagnosis has not chosen"):
+        diag.main([str(_study_folder(tmp_path)), "--figures", str(fig), "--markdown", str(doc), "--comparison-study", str(new)])
+    assert not fig.exists() and not new.exists() and "old" in doc.read_text()
+
+
+def test_a_doc_without_its_markers_or_a_folder_in_a_figures_place_refuses_every_output(tmp_path):
+    out, fig, new = _study_folder(tmp_path, finished=True), tmp_path / "fig", tmp_path / "cmp.toml"
+    swapped = _doc(tmp_path, f"head\n{diag.END}\nold\n{diag.START}\n")  # an IndexError before
+    with pytest.raises(diag.StampError, match=r"lacks the markers .* \(the start marker, then the end one\)"):
+        diag.main([str(out), "--figures", str(fig), "--markdown", str(swapped), "--comparison-study", str(new)])
+    assert not fig.exists() and not new.exists()
+    (fig / "teacher.png").mkdir(parents=True)
+    doc = _doc(tmp_path)
+    with pytest.raises(diag.StampError, match="teacher.png is a folder, so the figure cannot be written there"):
+        diag.main([str(out), "--figures", str(fig), "--markdown", str(doc), "--comparison-study", str(new)])
+    assert not (fig / "ladder.png").exists() and not new.exists() and "old" in doc.read_text()
+
+
+def test_the_report_writes_every_output_and_a_read_only_doc_stays_read_only(tmp_path):
+    out, fig, new, doc = _study_folder(tmp_path, finished=True), tmp_path / "fig", tmp_path / "cmp.toml", _doc(tmp_path)
+    doc.chmod(0o444)  # came back 644 before
+    assert diag.main([str(out), "--figures", str(fig), "--markdown", str(doc), "--comparison-study", str(new)]) == 0
+    assert doc.stat().st_mode & 0o777 == 0o444 and "old" not in doc.read_text() and doc.read_text().endswith("tail\n")
+    assert (fig / "ladder.png").stat().st_size > 1000 and (fig / "teacher.png").stat().st_size > 1000
+    assert 'name = "stamp-comparison"' in new.read_text()
+
+
+def test_a_doc_that_is_not_utf8_text_is_refused(tmp_path):
+    doc = tmp_path / "doc.md"
+    doc.write_bytes(f"{diag.START}\n\xff\n{diag.END}\n".encode("latin-1"))  # a UnicodeDecodeError before
+    with pytest.raises(diag.StampError, match="doc.md is not UTF-8 text"):
+        diag.main([str(_study_folder(tmp_path)), "--markdown", str(doc)])
+
+
+@pytest.mark.parametrize("option, path, why", [
+    ("--markdown", "missing.md", "missing.md does not exist"),  # FileNotFoundError before
+    ("--markdown", "folder", "folder is a folder; a file is expected"),  # IsADirectoryError before
+    ("--comparison-study", "afile/cmp.toml", "afile is a file, so .*cmp.toml cannot be created under it"),
+    ("--comparison-study", "folder", "folder is a folder; a file path is expected"),
+    ("--comparison-study", "afile", "afile exists and was left as it is: remove it first"),
+    ("--figures", "afile", "afile is a file; a folder is expected"),  # FileExistsError before
+    ("--figures", "afile/fig", "afile is a file, so .*fig cannot be created under it"),
+])
+def test_output_paths_that_cannot_work_are_refused_while_parsing(tmp_path, capsys, option, path, why):
+    import re
+
+    out = _study_folder(tmp_path)
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "afile").write_text("kept\n")
+    with pytest.raises(SystemExit) as e:
+        diag.main([str(out), option, str(tmp_path / path)])
+    assert e.value.code == 2 and re.search(why, capsys.readouterr().err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "folder", "study"] and not any((tmp_path / "folder").iterdir())
+    assert (tmp_path / "afile").read_text() == "kept\n"
+
+
+def test_a_folder_of_another_study_is_refused(tmp_path):
+    out = _study_folder(tmp_path)
+    (out / "study.toml").write_text((Path(REPO) / "studies" / "cpu-smoke.toml").read_text())  # every verdict "pending" before
+    with pytest.raises(diag.StampError, match="holds the study 'cpu-smoke', but this script reads the study 'stamp-diagnosis'"):
+        diag.main([str(out)])
+
+
+def test_a_broken_record_is_an_error_naming_it(tmp_path):
+    out = _study_folder(tmp_path)
+    bad = out / "runs" / "metaworld" / "plate-slide" / "r01-stamp-path" / "seed1" / "eval.json"
+    bad.write_text('{"complete": true, "successes": 30, "episodes": 20}')  # counted before
+    with pytest.raises(diag.StampError, match=f"^{bad}: successes is 30, not a whole number from 0 to its 20 episodes; "
+                                              "remove it and rerun its eval stage"):
+        diag.main([str(out)])
