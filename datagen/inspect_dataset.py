@@ -27,13 +27,16 @@ from stamp_ms.data.hdf5_format import (
     read_masks,
 )
 
+RENDER_DEFAULTS = {"demo": 0, "frames": 4}  # the parser's are None, so that main can tell them given without --render
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, prog="datagen/inspect_dataset.py", description=__doc__.split("\n\n")[0])
     p.add_argument("file", type=input_file, help="a stamp-ms .h5 dataset")
     p.add_argument("--render", type=output_file, metavar="OUT.png", help="draw point-cloud frames of --demo into a PNG")
-    p.add_argument("--demo", type=non_negative_int, default=0, help="demo index for --render")
-    p.add_argument("--frames", type=positive_int, default=4, help="frames to draw with --render (evenly spaced)")
+    p.add_argument("--demo", type=non_negative_int, help=f"demo index for --render (default {RENDER_DEFAULTS['demo']})")
+    p.add_argument("--frames", type=positive_int,
+                   help=f"frames to draw with --render, evenly spaced (default {RENDER_DEFAULTS['frames']})")
     p.add_argument("--replay", type=non_negative_int, metavar="K",
                    help="replay demo K's actions from its initial state; report success, state drift and cloud drift "
                         "(exit 1 on a mismatch)")
@@ -121,8 +124,17 @@ def render(path: Path, demo: int, n_frames: int, out: Path) -> None:
 def main() -> int:
     parser = build_parser()
     args = parser.parse_args()
-    if args.by_states and args.replay is None:
-        parser.error("--by-states goes with --replay K (it says how demo K is replayed)")
+    for given, partner, why in (  # an option that only qualifies another is refused alone, not silently ignored
+        (args.demo is not None, args.render, "--demo goes with --render OUT.png (it says which demo is drawn; "
+                                             "--replay K names its own demo, and the summary lists every demo)"),
+        (args.frames is not None, args.render, "--frames goes with --render OUT.png (it says how many frames are drawn)"),
+        (args.by_states, args.replay is not None, "--by-states goes with --replay K (it says how demo K is replayed)"),
+    ):
+        if given and not partner:
+            parser.error(why)
+    for k, v in RENDER_DEFAULTS.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
     s = summarize(args.file)
     if args.json:
         print(json.dumps(s, indent=2))

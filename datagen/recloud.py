@@ -115,7 +115,19 @@ def read_source(path: Path) -> Source:
         raise StampError(f"{path} cannot be reclouded: in {cfg.suite}, {reason}, so restored states would not give the "
                          "observations the demos were recorded with. Collect the dataset again with the new "
                          "observation options (datagen/collect.py).")
+    check_copied_values(path, demos)
     return Source(path, sha256_of(path), cfg, attrs, demos, steps, adapter.reobserve_atol)
+
+
+def check_copied_values(path: Path, demos: list[str]) -> None:
+    """Refuses NaN/inf in what a recloud copies unchanged (actions, rewards, states, the observations not rendered
+    anew), naming the input, the demo and what to do, as inspect_dataset.py and training would refuse the output."""
+    with open_dataset(path) as f:
+        for name in demos:
+            g = demo_group(f, name)
+            for key in ("actions", "rewards", "states", *(f"obs/{k}" for k in obs_keys(g) if not rendered(k))):
+                if key not in g or g[key].dtype.kind in "fc":  # integers (images, masks) hold no NaN: not read twice
+                    read_array(g, key, finite=True)
 
 
 def recloud_settings(src: Source, obs: ObsConfig, device: str = "cpu") -> dict[str, Any]:
@@ -258,8 +270,9 @@ def recloud(src: Source, obs: ObsConfig, out: Path, *, command: str = "", replay
     with exclusive_output(out, "a recloud"):
         try:
             return _recloud(src, obs, out, command, replay_envs, device, progress)
-        except OSError as e:
-            if not is_disk_full(e):
+        except Exception as e:
+            RecloudParts(out).folder.remove_if_unused()  # refused before the first demo (a bad --camera): nothing left behind
+            if not (isinstance(e, OSError) and is_disk_full(e)):
                 raise
             raise StampError(f"the disk is full ({e}). Finished demos are kept in {RecloudParts(out).root} and "
                              f"{out} is untouched; free space and run the same command again to resume.") from e

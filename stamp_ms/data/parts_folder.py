@@ -54,3 +54,11 @@ class PartsFolder:
 
     def remove(self) -> None:
         shutil.rmtree(self.root)
+
+    def remove_if_unused(self) -> None:
+        """Remove the folder if it holds no finished part (only settings.json, or a killed write's leftovers): a run
+        refused before its first part (a camera the model lacks, an empty crop) then leaves nothing behind, while a
+        folder with finished parts stays for the resume. Only the holder of the output's lock may call this, so
+        that no other run is filling the folder."""
+        if self.exists() and not self.parts():
+            self.remove()

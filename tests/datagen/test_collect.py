@@ -1,3 +1,4 @@
+import dataclasses
 
 import h5py
 import numpy as np
@@ -5,7 +6,7 @@ import pytest
 
 from datagen.collection import CollectConfig, PartsDir
 from datagen.recloud import sha256_of as sha
-from stamp_ms.data import read_info
+from stamp_ms.data import Episode, read_info
 from tests.conftest import kill_collection, run_cli
 
 
@@ -122,7 +123,28 @@ def test_empty_crop_is_an_error_and_writes_no_output(tmp_path):
     r = run_cli("collect", "--task", "reach", "--episodes", "1", "--max-steps", "5",
                 "--crop-low", "5", "5", "5", "--crop-high", "6", "6", "6", "--out", out)
     assert r.returncode == 2 and "empty after cropping" in r.stderr and "Traceback" not in r.stderr
-    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []  # the output, its parts folder (made before the first cloud) and its lock
+
+
+def test_a_camera_the_model_lacks_leaves_no_parts_folder_and_keeps_finished_attempts(tmp_path):
+    """--camera is checked only when the first environment is built, after OUT.parts/ was made: a refusal then removes
+    a parts folder that holds nothing but its settings, and keeps one that holds a finished attempt (the resume)."""
+    bad = ("--task", "reach", "--episodes", "1", "--max-steps", "100", "--camera", "nosuchcam")
+    says = "error: camera 'nosuchcam' is not in this model; cameras: "
+    fresh = tmp_path / "fresh"
+    r = run_cli("collect", *bad, "--out", fresh / "x.h5")
+    assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert list(fresh.iterdir()) == []
+    out = tmp_path / "resumed" / "x.h5"
+    cfg = CollectConfig.suite_default("metaworld", "reach", max_steps=100)
+    parts = PartsDir(out)
+    parts.open(dataclasses.replace(cfg, obs=dataclasses.replace(cfg.obs, camera="nosuchcam")).to_dict())  # this command's
+    parts.save(Episode(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.uint8), {},
+                       attrs={"attempt": 0, "seed": 0, "success": False}))  # a finished (failed) attempt 0
+    settings = (parts.root / "settings.json").read_bytes()
+    r = run_cli("collect", *bad, "--out", out)
+    assert r.returncode == 2 and says in r.stderr, r.stderr  # same settings: it resumed, and built an environment
+    assert parts.done() == {0: False} and (parts.root / "settings.json").read_bytes() == settings and not out.exists()
 
 
 def test_list_tasks():

@@ -44,6 +44,29 @@ def test_inspect_cli_summary_render_and_replay(reach_dataset, tmp_path):
     assert all(d["success"] for d in s["demos"])
 
 
+@pytest.mark.parametrize("args, says", [
+    (["--demo", "1"], "--demo goes with --render OUT.png (it says which demo is drawn; --replay K names its own demo"),
+    (["--replay", "0", "--demo", "1"], "--demo goes with --render OUT.png"),
+    (["--frames", "2"], "--frames goes with --render OUT.png"),
+    (["--by-states"], "--by-states goes with --replay K"),
+])
+def test_an_option_without_the_one_it_qualifies_is_refused_not_ignored(reach_dataset, args, says):
+    """--help says --demo and --frames are for --render (and --by-states for --replay): alone they would do nothing."""
+    out, _ = reach_dataset
+    r = run_cli("inspect_dataset", out, *args)
+    assert r.returncode == 2 and f"error: {says}" in r.stderr and r.stdout == "", r.stderr
+
+
+def test_render_draws_the_demo_and_frames_asked_for(reach_dataset, tmp_path):
+    out, _ = reach_dataset
+    png = tmp_path / "d1.png"
+    r = run_cli("inspect_dataset", out, "--render", png, "--demo", "1", "--frames", "2")
+    assert r.returncode == 0 and f"wrote {png}" in r.stdout, r.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    r = run_cli("inspect_dataset", out, "--render", tmp_path / "d2.png", "--demo", "2")
+    assert r.returncode == 2 and "there is no demo 2" in r.stderr and not (tmp_path / "d2.png").exists(), r.stderr
+
+
 def test_inspect_names_a_corrupt_file(tmp_path):
     bad = tmp_path / "bad.h5"
     bad.write_bytes(b"not hdf5 at all")

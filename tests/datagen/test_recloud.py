@@ -1,5 +1,6 @@
 """datagen/recloud.py on real MetaWorld and ManiSkill files: new clouds from the stored states, everything else copied."""
 
+import dataclasses
 import json
 import os
 import re
@@ -123,6 +124,49 @@ def test_replay_options_the_suite_cannot_use_are_refused_before_anything_is_writ
     r = run_cli("recloud", src, "--out", out, "--device", "cuda")  # parsing refuses it on a machine without CUDA
     assert r.returncode != 0 and ("has no CUDA device" in r.stderr or "one demo at a time" in r.stderr), r.stderr
     assert not list(tmp_path.iterdir()) and sha256(src) == digest
+
+
+def test_a_camera_the_model_lacks_leaves_no_parts_folder_and_keeps_finished_demos(source, tmp_path):
+    """--camera is checked only when the replay builds its environment, after OUT.recloud-parts/ was made: a refusal
+    then removes a parts folder that holds nothing but its settings, and keeps one that holds a finished demo."""
+    from datagen.recloud import RecloudParts, read_source, recloud_settings
+    from stamp_ms.data.hdf5_format import demo_group, open_dataset, write_demo_copy
+
+    src, digest, _ = source
+    says = "error: camera 'nosuchcam' is not in this model; cameras: "
+    fresh = tmp_path / "fresh"
+    r = run_cli("recloud", src, "--out", fresh / "new.h5", "--camera", "nosuchcam")
+    assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert list(fresh.iterdir()) == []
+    out = tmp_path / "resumed" / "new.h5"
+    info = read_source(src)
+    parts = RecloudParts(out)
+    parts.open(recloud_settings(info, dataclasses.replace(info.cfg.obs, camera="nosuchcam")))  # this command's
+    with open_dataset(src) as f:
+        write_demo_copy(parts.demo_path(0), demo_group(f, "demo_0"), {}, {})  # a finished demo 0
+    settings = (parts.root / "settings.json").read_bytes()
+    r = run_cli("recloud", src, "--out", out, "--camera", "nosuchcam")
+    assert r.returncode == 2 and says in r.stderr, r.stderr  # same settings: it resumed demo 1, and built the replay
+    assert parts.done() == {0} and (parts.root / "settings.json").read_bytes() == settings and not out.exists()
+    assert sha256(src) == digest
+
+
+@pytest.mark.parametrize("array", ["actions", "obs/agent_pos"])
+def test_nan_in_a_copied_array_of_the_input_is_refused_before_anything_is_written(source, tmp_path, array):
+    """A recloud copies actions, states and the observations it does not render: NaN there is refused up front, with
+    the input and the demo named, not copied into a file that inspect_dataset.py and training then refuse."""
+    src, _, _ = source
+    bad = tmp_path / "nan.h5"
+    bad.write_bytes(src.read_bytes())
+    with h5py.File(bad, "r+") as f:
+        f[f"data/demo_1/{array}"][3, 0] = np.nan
+    digest = sha256(bad)
+    out = tmp_path / "new.h5"
+    r = run_cli("recloud", bad, "--out", out, "--num-points", "64")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"error: {bad}: demo_1/{array} holds NaN/inf values (first at step 3)" in r.stderr, r.stderr
+    assert "Re-collect the dataset, or drop demo_1 from it" in r.stderr
+    assert list(tmp_path.iterdir()) == [bad] and sha256(bad) == digest
 
 
 @pytest.mark.parametrize("suite, says", [("adroit", "last substep")])
