@@ -48,6 +48,9 @@ def read_dp3_zarr(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
 
     if not path.exists():
         raise DatasetError(f"{path} does not exist")
+    if not path.is_dir() and path.suffix != ".zip":  # zarr reads a folder, or a zipped one (its ZipStore)
+        raise DatasetError(f"{path} is a file; a DP3 zarr store is a folder (NAME.zarr, holding data/ and meta/) or that "
+                           "folder zipped as a .zip file")
     try:
         root = zarr.open(str(path), mode="r")
     except Exception as e:  # zarr raises several types for a non-store path
@@ -141,6 +144,9 @@ def import_dp3_zarr(args: argparse.Namespace) -> int:
 
 def main() -> int:
     args = build_parser().parse_args()
+    if args.fmt != "dp3-zarr" and args.input.is_dir():  # h5py's error for a folder is many lines of its internals
+        raise StampError(f"{args.input} is a folder; {'--to ' + args.to if args.to else '--from maniskill'} reads a file "
+                         f"({'a stamp-ms .h5 dataset' if args.to else 'a ManiSkill trajectory .h5 with its .json beside it'})")
     if args.fmt == "dp3-zarr" or args.to is None:
         if args.out.exists():
             raise StampError(f"{args.out} already exists; it was left untouched. Choose another --out or delete it first.")

@@ -57,12 +57,35 @@ def read_maniskill_json(path: Path) -> dict[str, Any]:
         raise DatasetError(f"{meta_path} is missing: ManiSkill writes a trajectory as {path.name} plus {meta_path.name} "
                            "(env id, env kwargs, episode seeds); put the .json that came with it beside it")
     try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
+        meta = json.loads(meta_path.read_bytes())
+    except ValueError as e:  # also bytes that are not UTF-8
         raise DatasetError(f"{meta_path} is not valid JSON ({e}); restore it from the trajectory's source") from e
+    except OSError as e:
+        raise DatasetError(f"{meta_path} cannot be read ({e.strerror or e})") from e
+    restore = "; it does not describe a ManiSkill trajectory file (restore the .json that came with it)"
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{meta_path} holds {_json_kind(meta)}, not the object ManiSkill writes (env_info, episodes){restore}")
     if not meta.get("episodes"):
-        raise DatasetError(f"{meta_path} lists no episodes; it does not describe a ManiSkill trajectory file")
+        raise DatasetError(f"{meta_path} lists no episodes{restore}")
+    episodes = meta["episodes"]
+    if not isinstance(episodes, list) or not all(isinstance(e, dict) and _is_int(e.get("episode_id")) for e in episodes):
+        raise DatasetError(f"{meta_path}: episodes is not an array of objects each with a whole-number episode_id{restore}")
+    env_info = meta.get("env_info") or {}
+    for name, value in (("env_info", env_info), ("env_info.env_kwargs", isinstance(env_info, dict) and env_info.get("env_kwargs"))):
+        if not isinstance(value or {}, dict):
+            raise DatasetError(f"{meta_path}: {name} is {_json_kind(value)}, not an object{restore}")
     return meta
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)  # JSON's true is no episode id
+
+
+def _json_kind(v: Any) -> str:
+    """What a JSON value is, as JSON names it."""
+    if isinstance(v, bool) or v is None:
+        return json.dumps(v)
+    return {dict: "an object", list: "an array", str: "a string"}.get(type(v), "a number")
 
 
 def _trajectory(f: h5py.File, episode: dict[str, Any]) -> h5py.Group:
@@ -79,7 +102,8 @@ def _trajectory(f: h5py.File, episode: dict[str, Any]) -> h5py.Group:
 
 
 def _episode_seed(episode: dict[str, Any]) -> int:
-    seed = (episode.get("reset_kwargs") or {}).get("seed", episode.get("episode_seed"))
+    reset_kwargs = episode.get("reset_kwargs")
+    seed = (reset_kwargs if isinstance(reset_kwargs, dict) else {}).get("seed", episode.get("episode_seed"))
     if isinstance(seed, list) and len(seed) == 1:
         seed = seed[0]
     if not isinstance(seed, int):

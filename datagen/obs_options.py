@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 
 from envs import ObsConfig, suite_class
-from stamp_ms.cli import finite_float, positive_int
+from stamp_ms.cli import Device, finite_float, positive_int
 from stamp_ms.errors import StampError
 
 
@@ -39,21 +39,7 @@ def add_replay_arguments(g: argparse._ActionsContainer) -> None:
                    help="cpu, or cuda[:K] for ManiSkill's GPU simulation and rendering")
 
 
-def replay_device(text: str) -> str:
-    """`cpu` or `cuda[:K]`, a CUDA device only where one exists."""
-    from envs.state_replay import device_type
-
-    try:
-        kind = device_type(text)
-    except StampError as e:
-        raise argparse.ArgumentTypeError(str(e)) from e
-    if kind == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            raise argparse.ArgumentTypeError(f"{text}: this machine has no CUDA device (torch.cuda.is_available() is "
-                                             "False); use --device cpu --replay-envs 1")
-    return text
+replay_device = Device(without_cuda="use --device cpu --replay-envs 1")  # cpu or cuda[:K], a CUDA device only where one exists
 
 
 def camera_list(text: str) -> tuple[str, ...]:

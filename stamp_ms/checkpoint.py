@@ -69,6 +69,12 @@ def write_checkpoint(ck: dict[str, Any], path: Path) -> None:
         raise fh.error from None
 
 
+# What torch.save writes first: a zip archive (its format since torch 1.6), or the pickled magic number of its legacy
+# format. A file that starts otherwise is no PyTorch file at all, and its bytes must not reach an unpickler, whose
+# error for them (a "disallowed" opcode in random bytes) would misreport it as one that could run code.
+TORCH_FILE_STARTS = (b"PK\x03\x04", b"\x80\x02\x8a\x0a")
+
+
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Read a checkpoint without running code: `weights_only=True` unpickles tensors and plain data only
     (all a stamp-ms checkpoint holds), so a file carrying other objects is refused, never executed."""
@@ -76,13 +82,25 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not p.exists():
         raise StampError(f"checkpoint {p} does not exist")
     try:
+        with open(p, "rb") as fh:
+            start = fh.read(4)
+    except OSError as e:
+        raise StampError(f"checkpoint {p} cannot be read ({e.strerror or e})") from e
+    if start not in TORCH_FILE_STARTS:
+        raise StampError(f"{p} is not a PyTorch checkpoint file (corrupt, or another kind of file); give latest.pt or "
+                         "best.pt written by train/run.py")
+    try:
         ck = torch.load(p, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         raise StampError(f"{p} was refused: it holds Python objects other than tensors and plain data, and loading "
                          "it could run code. stamp-ms checkpoints never do; use one written by train/run.py.") from e
     except Exception as e:  # torch raises several types for a damaged file
         raise StampError(f"{p} is not a readable checkpoint ({type(e).__name__}: {e}); it may be truncated") from e
-    if not isinstance(ck, dict) or ck.get("format") not in (1, 2, CKPT_FORMAT) or "policy_config" not in ck:
+    fmt = ck.get("format") if isinstance(ck, dict) else None
+    if isinstance(fmt, int) and not isinstance(fmt, bool) and fmt > CKPT_FORMAT:
+        raise StampError(f"{p} was written in checkpoint format {fmt}, newer than this code's format {CKPT_FORMAT}: "
+                         "update stamp-ms (git pull, then make setup) to read it")
+    if fmt not in (1, 2, CKPT_FORMAT) or "policy_config" not in ck:
         raise StampError(f"{p} is not a stamp-ms checkpoint (format {CKPT_FORMAT})")
     return migrate_checkpoint(ck, p)
 
@@ -131,9 +149,22 @@ def _format2_to_3(ck: dict[str, Any]) -> dict[str, Any]:
 
 
 def policy_from_checkpoint(path: str | os.PathLike, use_ema: bool = True) -> tuple[Policy, dict[str, Any]]:
-    """The policy a checkpoint holds, in eval mode (its EMA weights unless `use_ema` is False), and the checkpoint."""
+    """The policy a checkpoint holds, in eval mode (its EMA weights unless `use_ema` is False), and the checkpoint.
+    Weights that do not fit its config, or hold NaN/inf, are refused: a NaN policy would run whole evaluations of
+    NaN actions and report them as failed episodes."""
     ck = load_checkpoint(path)
     cfg = PolicyConfig.from_dict(ck["policy_config"])
     policy = make_policy(cfg)
-    policy.load_state_dict(ck["ema"]["model"] if use_ema else ck["model"])
+    which = "EMA" if use_ema else "raw"
+    try:
+        policy.load_state_dict(ck["ema"]["model"] if use_ema else ck["model"])
+    except (KeyError, TypeError, RuntimeError) as e:  # missing, not a dict, or names/shapes that do not fit
+        detail = " ".join(str(e).split())  # load_state_dict's message spans lines
+        raise StampError(f"{path}: its {which} weights do not fit its policy_config ({type(e).__name__}: "
+                         f"{detail[:300]}); the file is corrupt or was edited. Use another checkpoint.") from e
+    bad = [name for name, t in policy.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise StampError(f"{path}: its {which} weights hold NaN or inf ({len(bad)} tensors, e.g. {bad[0]}): the training "
+                         "diverged or the file is corrupt. Use another checkpoint (best.pt, or one from a training that "
+                         "did not diverge, e.g. with a lower --lr).")
     return policy.eval(), ck

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -81,7 +82,8 @@ _paths_checked = True  # off inside paths_unchecked()
 @contextmanager
 def paths_unchecked() -> Iterator[None]:
     """Parse command lines whose paths do not exist yet: a study plans its stages before their inputs are made, and
-    from another folder than the stages run in. Path options are read as paths; every other check stays."""
+    from another folder than the stages run in (and on another machine: a Ray node with the GPU the head lacks). Path
+    options are read as paths and --device by its form only (cuda[:K] not looked for here); every other check stays."""
     global _paths_checked
     before, _paths_checked = _paths_checked, False
     try:
@@ -181,13 +183,38 @@ input_file, input_dir, input_path = (ExistingPath(k) for k in KINDS)
 output_file, output_dir, output_path = (OutputPath(k) for k in KINDS)
 
 
-def require_device(device: str) -> None:
-    """Fail early, with what to do, when --device cuda meets a machine without CUDA."""
-    if device.startswith("cuda"):
+class Device:
+    """`cpu` or `cuda[:K]`, a CUDA device only where this machine has it: a typo or a missing GPU is refused while
+    parsing, before a run folder, an output file or a worker exists (torch would refuse it later, with a traceback).
+    `without_cuda` says what to do on a machine without one."""
+
+    def __init__(self, without_cuda: str = "use --device cpu") -> None:
+        self.without_cuda = without_cuda
+        self.__name__ = "device"
+
+    def __call__(self, text: str) -> str:
+        if not re.fullmatch(r"cpu|cuda(:[0-9]+)?", text):
+            raise argparse.ArgumentTypeError(f"expected cpu or cuda[:K] (K a GPU's index), got {text!r}")
+        kind, colon, index = text.partition(":")
+        if kind == "cuda" and _paths_checked:
+            import torch
+
+            count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+            if not count:
+                raise argparse.ArgumentTypeError(f"{text}: this machine has no CUDA device (torch.cuda.is_available() "
+                                                 f"is False); {self.without_cuda}")
+            if colon and int(index) >= count:
+                raise argparse.ArgumentTypeError(f"{text}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+        return text
+
+    def bad_values(self, tmp: Path) -> list[str]:
         import torch
 
-        if not torch.cuda.is_available():
-            raise StampError(f"--device {device} was asked for but no CUDA device is visible; use --device cpu")
+        return ["", "banana", "gpu", "CPU", "cpu:0", "cuda:", "cuda:x", "cuda:-1", "cuda:99999"] + \
+            ([] if torch.cuda.is_available() else ["cuda", "cuda:0"])
+
+
+device = Device()
 
 
 class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -197,7 +224,8 @@ class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.Argum
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if action.default in (None, False, argparse.SUPPRESS) or "default" in text.lower():
+        # `is`, not `in (None, False)`: 0 == False, and a default of 0 (--seed, --workers) is worth showing
+        if action.default is None or action.default is False or action.default == argparse.SUPPRESS or "default" in text.lower():
             return text
         return super()._get_help_string(action)
 

@@ -20,7 +20,7 @@ import sys
 
 from stamp_ms.atomic_files import write_failure, write_json_atomic
 from stamp_ms.checkpoint import policy_from_checkpoint
-from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_dir, output_file, positive_int, require_device, run_main, seed
+from stamp_ms.cli import DefaultsHelpFormatter, device, input_file, output_dir, output_file, positive_int, run_main, seed
 from stamp_ms.errors import StampError
 from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit
 from train.rollout.runner import EvaluationAborted
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", type=output_dir, help="write MP4s (camera | point cloud) of the first --video-episodes episodes here")
     p.add_argument("--video-episodes", type=positive_int, default=1, help="with --video: how many of the first episodes to record")
     p.add_argument("--json", type=output_file, help="write the report here (success_rate, episodes, mean_episode_length, latency_ms, ...)")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (policy inference)")
+    p.add_argument("--device", type=device, default="cpu", help="cpu or cuda[:K] (policy inference)")
     p.add_argument("--max-steps", type=positive_int,
                    help="episode length (default: MetaWorld the dataset's budget; ManiSkill max(registered limit, 1.5 x mean demo length))")
     p.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA weights")
@@ -51,7 +51,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
-    require_device(args.device)
     if args.json and args.json.exists() and args.json.is_dir():
         raise StampError(f"--json {args.json} is a folder; give a file name")
     policy, ck = policy_from_checkpoint(args.ckpt, use_ema=not args.no_ema)

@@ -36,6 +36,7 @@ from stamp_ms.checkpoint import checkpoint_dataset
 from stamp_ms.cli import (
     DefaultsHelpFormatter,
     Real,
+    device,
     fraction,
     input_file,
     non_negative_float,
@@ -44,7 +45,6 @@ from stamp_ms.cli import (
     positive_float,
     positive_int,
     probability,
-    require_device,
     run_main,
     seed,
 )
@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=seed, default=0, help="seeds the weights, the batch order, the noise and the rollouts")
     p.add_argument("--out", type=output_dir, default=Path("runs/train"), help="run folder: checkpoints, metrics.jsonl, tb/, results.json, videos/")
     p.add_argument("--resume", action="store_true", help="continue from OUT/latest.pt")
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--device", type=device, default="cpu", help="cpu or cuda")
     p.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader worker processes")
     p.add_argument("--save-every", type=positive_int, default=1000,
                    help="steps between latest.pt writes (also written at every evaluation and at the end)")
@@ -180,7 +180,6 @@ def parse_field_settings(items: list[str]) -> dict[str, Any]:
 
 def main() -> int:
     args = build_parser().parse_args()
-    require_device(args.device)
     pcfg = policy_config(args)
     if args.grad_clip is not None and not args.grad_clip > 0:
         raise StampError(f"--grad-clip must be > 0, got {args.grad_clip} (leave it out for no clipping)")

@@ -71,6 +71,29 @@ def test_bad_zarr_and_existing_output_are_refused(tmp_path):
     assert r.returncode == 2 and "does not exist" in r.stderr
 
 
+def test_a_file_given_as_a_zarr_store_is_named_in_one_line(tmp_path):
+    """zarr's own message for it printed a literal "%r"."""
+    src = tmp_path / "noth5.h5"
+    src.write_bytes(b"\x89HDF\r\n\x1a\n not a zarr store")
+    r = run_cli("convert", "--from", "dp3-zarr", src, "--out", tmp_path / "x.h5")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "%r" not in r.stderr, r.stderr
+    assert r.stderr.strip() == f"error: {src} is a file; a DP3 zarr store is a folder (NAME.zarr, holding data/ and meta/) " \
+                               "or that folder zipped as a .zip file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["noth5.h5"]
+
+
+@pytest.mark.parametrize("way,reads", [(["--to", "lerobot"], "a stamp-ms .h5 dataset"), (["--to", "maniskill"], "a stamp-ms .h5 dataset"),
+                                       (["--from", "maniskill"], "a ManiSkill trajectory .h5 with its .json beside it")])
+def test_a_folder_where_a_file_is_read_is_named_in_one_line(tmp_path, way, reads):
+    """h5py's error for a folder spanned lines of its internals (file descriptor, errno, buf, offset ...)."""
+    src = tmp_path / "DIR.h5"
+    src.mkdir()
+    r = run_cli("convert", *way, src, "--out", tmp_path / "out")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip() == f"error: {src} is a folder; {' '.join(way)} reads a file ({reads})"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["DIR.h5"] and not any(src.iterdir())
+
+
 def test_zarr_with_pickled_objects_is_refused_unread(tmp_path):
     import numcodecs
 

@@ -128,3 +128,25 @@ def test_unusable_inputs_are_refused(motion_planned, reach_dataset, tmp_path):
     metaworld, _ = reach_dataset
     r = run_cli("convert", "--to", "maniskill", metaworld, "--out", tmp_path / "mw")
     assert r.returncode == 2 and "is a metaworld dataset" in r.stderr and not (tmp_path / "mw.h5").exists()
+
+
+@pytest.mark.parametrize("meta,says", [
+    ([], "holds an array, not the object ManiSkill writes (env_info, episodes)"),
+    ("trajectory", "holds a string, not the object ManiSkill writes"),
+    ({"episodes": []}, "lists no episodes"),
+    ({"episodes": {"0": {}}}, "episodes is not an array of objects each with a whole-number episode_id"),
+    ({"episodes": [{"episode_seed": 0}]}, "episodes is not an array of objects each with a whole-number episode_id"),
+    ({"episodes": [{"episode_id": 0}], "env_info": ["PickCube-v1"]}, "env_info is an array, not an object"),
+    ({"episodes": [{"episode_id": 0}], "env_info": {"env_id": "PickCube-v1", "env_kwargs": 3}}, "env_info.env_kwargs is a number"),
+])
+def test_a_trajectory_json_of_the_wrong_shape_is_named(tmp_path, meta, says):
+    """traj.json holding [] gave AttributeError: 'list' object has no attribute 'get'. Refused before ManiSkill loads."""
+    src = tmp_path / "traj.h5"
+    with h5py.File(src, "w") as f:
+        f.create_dataset("traj_0/actions", data=np.zeros((3, 8), dtype=np.float32))
+    src.with_suffix(".json").write_text(json.dumps(meta))
+    out = tmp_path / "out.h5"
+    r = run_cli("convert", "--from", "maniskill", src, "--out", out)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and not out.exists(), r.stderr
+    assert r.stderr.startswith(f"error: {src.with_suffix('.json')}") and says in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr

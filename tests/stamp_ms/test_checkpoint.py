@@ -2,6 +2,8 @@
 migrate where that is exact, else are refused with what to do."""
 
 import os
+import pickle
+import re
 import subprocess
 import sys
 
@@ -34,6 +36,89 @@ def test_load_checkpoint_refuses_a_payload(hostile):
     with pytest.raises(StampError, match="refused.*could run code"):
         load_checkpoint(path)
     assert not marker.exists()
+
+
+def test_a_plain_pickle_with_a_payload_is_refused_unrun(tmp_path):
+    """Not torch.save's zip: a pickle (as pickle.dump writes it) never reaches an unpickler."""
+    marker, path = tmp_path / "code_ran", tmp_path / "latest.pt"
+    path.write_bytes(pickle.dumps({"format": 3, "model": _Payload(str(marker))}))
+    with pytest.raises(StampError, match="not a PyTorch checkpoint file"):
+        load_checkpoint(path)
+    assert not marker.exists()
+
+
+def half_an_hdf5_file(path):
+    import h5py
+    import numpy as np
+
+    with h5py.File(path.with_suffix(".h5"), "w") as f:
+        f.create_dataset("data/demo_0/actions", data=np.random.default_rng(0).normal(size=(500, 4)))
+    path.write_bytes(path.with_suffix(".h5").read_bytes()[:8000])
+
+
+@pytest.mark.parametrize("make", [lambda p: p.write_text("hello, not a checkpoint\n"), lambda p: p.write_text("c" * 100),
+                                  lambda p: p.write_bytes(b""), half_an_hdf5_file], ids=["text", "c-text", "empty", "half-h5"])
+def test_a_file_of_another_kind_is_not_called_one_that_could_run_code(tmp_path, make):
+    """A text file or half an .h5 file is no PyTorch file: said so, not "loading it could run code" (what torch's
+    weights-only unpickler said of the random opcodes in its bytes)."""
+    path = tmp_path / "latest.pt"
+    make(path)
+    with pytest.raises(StampError, match=r"latest.pt is not a PyTorch checkpoint file \(corrupt, or another kind of file\)") as e:
+        load_checkpoint(path)
+    assert "could run code" not in str(e.value)
+
+
+def current_checkpoint(path, **changes):
+    """A checkpoint as format 3 writes it (a tiny STAMP's real weights, raw and EMA), with `changes` over it."""
+    from stamp_ms.checkpoint import CKPT_FORMAT
+    from stamp_ms.models import make_config, make_policy
+
+    cfg = make_config("stamp", "tiny", num_points=32)
+    weights = make_policy(cfg).state_dict()
+    ck = {"format": CKPT_FORMAT, "policy_config": cfg.to_dict(), "model": weights, "ema": {"model": dict(weights), "step": 3},
+          "dataset": {"config": {}}, "state": {"step": 3}}
+    torch.save({**ck, **changes}, path)
+    return weights
+
+
+def test_a_newer_format_says_to_update(tmp_path):
+    current_checkpoint(tmp_path / "future.pt", format=99)
+    with pytest.raises(StampError, match="written in checkpoint format 99, newer than this code's format 3: update stamp-ms"):
+        load_checkpoint(tmp_path / "future.pt")
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_weights_holding_nan_or_inf_are_refused(tmp_path, bad):
+    """A diverged training's EMA: refused where the policy is built, naming the weights used; the finite raw ones load."""
+    from stamp_ms.checkpoint import policy_from_checkpoint
+
+    weights = current_checkpoint(tmp_path / "x.pt")
+    ema = {k: torch.full_like(v, bad) if v.is_floating_point() else v for k, v in weights.items()}
+    current_checkpoint(tmp_path / "diverged.pt", ema={"model": ema, "step": 3})
+    with pytest.raises(StampError, match=r"diverged.pt: its EMA weights hold NaN or inf \(\d+ tensors.*Use another checkpoint"):
+        policy_from_checkpoint(tmp_path / "diverged.pt")
+    policy, _ = policy_from_checkpoint(tmp_path / "diverged.pt", use_ema=False)
+    assert all(torch.isfinite(t).all() for t in policy.state_dict().values() if t.is_floating_point())
+    name = next(k for k, v in weights.items() if v.is_floating_point() and v.numel() > 1)
+    one = dict(weights)
+    one[name] = one[name].clone()
+    one[name].view(-1)[1] = bad  # one value of one tensor is enough
+    current_checkpoint(tmp_path / "one.pt", model=one)
+    with pytest.raises(StampError, match=f"its raw weights hold NaN or inf \\(1 tensors, e.g. {re.escape(name)}\\)"):
+        policy_from_checkpoint(tmp_path / "one.pt", use_ema=False)
+
+
+def test_weights_that_do_not_fit_the_config_are_refused(tmp_path):
+    from stamp_ms.checkpoint import policy_from_checkpoint
+
+    weights = current_checkpoint(tmp_path / "x.pt")
+    name = next(iter(weights))
+    current_checkpoint(tmp_path / "edited.pt", ema={"model": {k: v for k, v in weights.items() if k != name}})
+    with pytest.raises(StampError, match=f"edited.pt: its EMA weights do not fit its policy_config.*{re.escape(name)}"):
+        policy_from_checkpoint(tmp_path / "edited.pt")
+    current_checkpoint(tmp_path / "no-ema.pt", ema={})
+    with pytest.raises(StampError, match="EMA weights do not fit"):
+        policy_from_checkpoint(tmp_path / "no-ema.pt")
 
 
 def test_eval_cli_refuses_a_payload(hostile):
@@ -80,9 +165,9 @@ def test_a_format1_baseline_checkpoint_is_refused_with_what_to_do(tmp_path):
     format1_checkpoint(tmp_path / "old.pt", "dp3")
     with pytest.raises(StampError, match="format-1 dp3 checkpoint.*Retrain it with train/run.py"):
         load_checkpoint(tmp_path / "old.pt")
-    torch.save({"format": 7, "policy_config": {}}, tmp_path / "future.pt")
+    torch.save({"format": "stamp-ms", "policy_config": {}}, tmp_path / "foreign.pt")
     with pytest.raises(StampError, match="not a stamp-ms checkpoint"):
-        load_checkpoint(tmp_path / "future.pt")
+        load_checkpoint(tmp_path / "foreign.pt")
 
 
 @pytest.mark.parametrize("old", [1, 2])

@@ -12,15 +12,27 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
-from stamp_ms.cli import ExistingPath, Integer, OutputPath, Real, sample_file, sample_folder
+from stamp_ms.cli import (
+    DefaultsHelpFormatter,
+    Device,
+    ExistingPath,
+    Integer,
+    OutputPath,
+    Real,
+    device,
+    paths_unchecked,
+    sample_file,
+    sample_folder,
+)
 from tests.conftest import REPO
 
 COMMANDS = ["datagen/collect.py", "datagen/inspect_dataset.py", "datagen/convert.py", "datagen/recloud.py", "train/run.py",
             "train/eval.py", "train/study.py", "bench/collect_speed.py", "bench/eval_throughput.py", "bench/fps.py",
             "bench/latency.py", "bench/maniskill.py", "bench/train_throughput.py"]
-CHECKED = (Integer, Real, ExistingPath, OutputPath)
-UNCHECKED = (int, float, Path, str)  # free text (task names, devices) has type None and is checked where it is used
+CHECKED = (Integer, Real, ExistingPath, OutputPath, Device)
+UNCHECKED = (int, float, Path, str)  # free text (task names) has type None and is checked where it is used
 
 
 def build_parser(command: str) -> argparse.ArgumentParser:
@@ -91,9 +103,10 @@ def test_bad_values_are_refused_while_parsing(parsers, command, tmp_path, capsys
 
 
 def run(command: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """A script (path in the repository) or an installed console command (stamp-train)."""
     env = {**os.environ, "PYTHONPATH": REPO}
-    return subprocess.run([sys.executable, os.path.join(REPO, command), *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=300)
+    argv = [sys.executable, os.path.join(REPO, command)] if command.endswith(".py") else [str(Path(sys.executable).parent / command)]
+    return subprocess.run([*argv, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
 
 
 @pytest.mark.parametrize("command,args", [
@@ -103,6 +116,10 @@ def run(command: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
     ("train/run.py", ["--data", "a file", "--out", "run", "--workers", "-1"]),
     ("train/run.py", ["--data", "a file", "--out", "a file"]),
     ("train/eval.py", ["--ckpt", "a folder", "--json", "report.json"]),
+    ("train/eval.py", ["--ckpt", "a file", "--json", "report.json", "--device", "banana"]),
+    ("train/run.py", ["--data", "a file", "--out", "run", "--device", "banana"]),
+    ("stamp-train", ["--data", "a file", "--out", "run", "--device", "banana"]),
+    ("datagen/convert.py", ["--from", "maniskill", "a file", "--out", "new.h5", "--device", "banana"]),
     ("train/study.py", ["run", "a file", "--out", "study", "--num-cpus", "0"]),
 ])
 def test_a_bad_value_creates_nothing(tmp_path, command, args) -> None:
@@ -113,6 +130,8 @@ def test_a_bad_value_creates_nothing(tmp_path, command, args) -> None:
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and "error:" in r.stderr, r.stderr
     assert sorted(tmp_path.rglob("*")) == before
+    if "banana" in args:
+        assert "argument --device: expected cpu or cuda[:K]" in r.stderr and "'banana'" in r.stderr, r.stderr
 
 
 def test_help_names_each_default_once(parsers):
@@ -127,5 +146,56 @@ def test_help_names_each_default_once(parsers):
             fmt = sub._get_formatter()
             text = fmt._get_help_string(a) % {**vars(a), "prog": sub.prog} if a.help else ""
             own = (a.help or "").lower().count("default")
-            assert text.lower().count("default") == max(own, 1 if a.default not in (None, False) else 0), (command, option_name(a), text)
+            shown = a.default is not None and a.default is not False  # `is`: a default of 0 is shown (0 == False)
+            assert text.lower().count("default") == max(own, 1 if shown else 0), (command, option_name(a), text)
             assert "(default: None)" not in text, (command, option_name(a), text)
+
+
+@pytest.mark.parametrize("command,option", [("datagen/collect.py", "--seed"), ("train/run.py", "--seed"),
+                                            ("train/run.py", "--workers"), ("train/eval.py", "--seed")])
+def test_help_shows_a_default_of_0(parsers, command, option):
+    """0 == False, so `default in (None, False)` hid every default of 0; a flag's False stays hidden."""
+    parser = parsers[command]
+    (a,) = [a for a in parser._actions if option in a.option_strings]
+    assert a.default == 0 and a.default is not False
+    text = " ".join(parser.format_help().split())  # the help as printed, unwrapped
+    entry = text.split(f" {option} {a.metavar or a.dest.upper()} ", 1)[1].split(" --", 1)[0]
+    assert entry.endswith("(default: 0)"), entry
+    flags = [a for a in parser._actions if a.default is False]
+    assert flags and all("%(default)" not in parser._get_formatter()._get_help_string(f) for f in flags)
+    assert "(default: False)" not in text
+
+
+def test_help_formatter_hides_only_none_false_and_suppress():
+    parser = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter)
+    for name, default in (("zero", 0), ("zero-float", 0.0), ("none", None), ("suppressed", argparse.SUPPRESS)):
+        parser.add_argument(f"--{name}", default=default, help="h")
+    parser.add_argument("--flag", action="store_true", help="h")
+    text = " ".join(parser.format_help().split())
+    assert "--zero ZERO h (default: 0)" in text and "--zero-float ZERO_FLOAT h (default: 0.0)" in text
+    assert "--none NONE h --" in text and text.endswith("--flag h") and text.count("(default:") == 2
+
+
+def test_device_reads_cpu_and_cuda_k_and_refuses_the_rest():
+    assert device("cpu") == "cpu"
+    for bad in ("banana", "cuda:x", "cuda:", "cpu:0", " cpu", "cuda:1.5", "cuda:\u00b3"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected cpu or cuda"):
+            device(bad)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_device_cuda_without_cuda_says_what_to_do_except_while_a_study_plans():
+    with pytest.raises(argparse.ArgumentTypeError, match="no CUDA device.*use --device cpu --replay-envs 1"):
+        Device(without_cuda="use --device cpu --replay-envs 1")("cuda")
+    with paths_unchecked():  # a study plans on its head node; the stage may run on a GPU node
+        assert device("cuda") == "cuda" and device("cuda:1") == "cuda:1"
+        with pytest.raises(argparse.ArgumentTypeError):
+            device("banana")  # the form is still checked
+
+
+@pytest.mark.gpu
+def test_device_refuses_a_gpu_index_this_machine_lacks():
+    n = torch.cuda.device_count()
+    assert device("cuda") == "cuda" and device(f"cuda:{n - 1}") == f"cuda:{n - 1}"
+    with pytest.raises(argparse.ArgumentTypeError, match=f"has {n} CUDA device"):
+        device(f"cuda:{n}")

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import h5py
 import imageio.v2 as imageio
 import numpy as np
 import pytest
@@ -102,7 +103,48 @@ def test_corrupt_or_foreign_checkpoints_are_refused_clearly(checkpoint, tmp_path
     assert r.returncode == 2 and "--num-envs" in r.stderr
     if not torch.cuda.is_available():
         r = run_eval("--ckpt", checkpoint, "--device", "cuda")
-        assert r.returncode == 2 and "no CUDA device is visible" in r.stderr
+        assert r.returncode == 2 and "argument --device: cuda: this machine has no CUDA device" in r.stderr, r.stderr
+
+
+def run_eval_in(folder, *args):
+    """train/eval.py from `folder`, which then shows what the command wrote (MuJoCo writes MUJOCO_LOG.TXT there)."""
+    return subprocess.run([sys.executable, os.path.join(REPO, "train/eval.py"), *map(str, args)], cwd=folder,
+                          env={**os.environ, "PYTHONPATH": REPO}, capture_output=True, text=True, timeout=600)
+
+
+def test_a_diverged_checkpoint_is_refused_before_any_episode(checkpoint, tmp_path):
+    """EMA weights all NaN (a diverged training) were evaluated as a policy: success 0/1, NaN controls in MuJoCo."""
+    ck = load_checkpoint(checkpoint)
+    ck["ema"]["model"] = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v for k, v in ck["ema"]["model"].items()}
+    torch.save(ck, tmp_path / "diverged.pt")
+    r = run_eval_in(tmp_path, "--ckpt", "diverged.pt", "--episodes", 1, "--num-envs", 1, "--max-steps", 5, "--json", "eval.json")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "diverged.pt: its EMA weights hold NaN or inf" in r.stderr and "Use another checkpoint" in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["diverged.pt"]  # no report, no MUJOCO_LOG.TXT
+
+
+def test_files_that_are_no_checkpoint_or_a_newer_one_are_named_as_such(checkpoint, tmp_path):
+    text, half = tmp_path / "notes.pt", tmp_path / "half.pt"
+    text.write_text("c" * 40 + "\n")  # 'c' is pickle's GLOBAL opcode: the weights-only unpickler said "could run code"
+    with h5py.File(tmp_path / "data.h5", "w") as f:
+        f.create_dataset("actions", data=np.zeros((2000, 4)))
+    half.write_bytes((tmp_path / "data.h5").read_bytes()[:8000])
+    for path in (text, half):
+        r = run_eval("--ckpt", path, "--episodes", 1)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert f"{path} is not a PyTorch checkpoint file (corrupt, or another kind of file)" in r.stderr, r.stderr
+        assert "could run code" not in r.stderr
+    ck = load_checkpoint(checkpoint)
+    torch.save({**ck, "format": 99}, tmp_path / "future.pt")
+    r = run_eval("--ckpt", tmp_path / "future.pt", "--episodes", 1)
+    assert r.returncode == 2 and "written in checkpoint format 99, newer than this code's format 3: update stamp-ms" in r.stderr, r.stderr
+
+
+def test_a_bad_device_is_refused_before_anything_is_written(checkpoint, tmp_path):
+    r = run_eval_in(tmp_path, "--ckpt", checkpoint, "--episodes", 1, "--json", "eval.json", "--video", "videos", "--device", "banana")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "argument --device: expected cpu or cuda[:K]" in r.stderr and "'banana'" in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_ctrl_c_while_the_workers_start_prints_one_message(checkpoint):
