@@ -25,7 +25,6 @@ from envs import SUITES, suite_class
 from stamp_ms.cli import DefaultsHelpFormatter, fraction, non_negative_float, output_file, positive_int, run_main, seed
 from stamp_ms.data.hdf5_format import demo_keys, open_dataset, read_masks, say_if_none_held_out, split_masks
 from stamp_ms.errors import StampError
-from stamp_ms.output_lock import exclusive_output
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -92,17 +91,6 @@ def check_output_path(out: Path) -> None:
         raise StampError(f"{out} exists but cannot be read, so it cannot be checked or resumed.")
 
 
-def remove_unused_parts(out: Path) -> None:
-    """Removes the parts folder of a failed collection if it holds no finished attempt: options such as --camera are
-    only checked when the first environment is built, after the folder was made. Under the output's lock, so the
-    folder of a run that holds it is left alone; a folder with finished attempts is always kept (it is the resume)."""
-    try:
-        with exclusive_output(out, "a collection"):
-            PartsDir(out).folder.remove_if_unused()
-    except StampError:
-        pass  # another run holds the output: the folder is its own
-
-
 def main() -> int:
     parser = build_parser()
     args = parser.parse_args()
@@ -145,9 +133,6 @@ def main() -> int:
         parts = PartsDir(args.out).root
         print(f"\ninterrupted: finished episodes are kept in {parts}; run the same command again to resume.", file=sys.stderr)
         return 130
-    except Exception:
-        remove_unused_parts(args.out)
-        raise
     finally:
         for bar in bars:
             bar.close()

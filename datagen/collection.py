@@ -279,8 +279,9 @@ def collect(
         try:
             return _collect(cfg, Path(out), episodes, workers=workers, max_attempts=max_attempts,
                             valid_fraction=valid_fraction, command=command, progress=progress)
-        except OSError as e:
-            if not is_disk_full(e):
+        except Exception as e:
+            PartsDir(Path(out)).folder.remove_if_unused()  # refused before its first attempt (a bad --camera): nothing left
+            if not (isinstance(e, OSError) and is_disk_full(e)):
                 raise
             raise StampError(f"the disk is full ({e}). Finished attempts are kept in {PartsDir(Path(out)).root} and "
                              f"{out} is untouched; free space and run the same command again to resume.") from e
