@@ -15,8 +15,11 @@ import json
 import sys
 from pathlib import Path
 
-from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms import cli
+from stamp_ms.cli import DefaultsHelpFormatter
 from stamp_ms.doc_blocks import fill_block
+from stamp_ms.errors import StampError
+from train.study_rules import replace_file
 
 REPO = Path(__file__).resolve().parents[1]
 START, END = "<!-- bench-tables:start -->", "<!-- bench-tables:end -->"
@@ -55,32 +58,42 @@ def eval_table(d: dict) -> str:
 
 
 def render(latency: Path, evaluation: Path) -> str:
-    return "\n\n".join([latency_tables(json.loads(latency.read_text())), eval_table(json.loads(evaluation.read_text()))])
+    try:
+        return "\n\n".join([latency_tables(json.loads(latency.read_text())), eval_table(json.loads(evaluation.read_text()))])
+    except (ValueError, KeyError, TypeError, IndexError) as e:  # JSON that is not what the benchmark writes
+        raise StampError(f"{latency} or {evaluation} is not the --json output of bench/latency.py and "
+                         f"bench/eval_throughput.py ({type(e).__name__}: {e}): rerun the benchmark with --json") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--latency", type=cli.input_file, default=REPO / "docs/results/bench/latency.json",
+                   help="the --json output of bench/latency.py")
+    p.add_argument("--eval", type=cli.input_file, default=REPO / "docs/results/bench/eval_throughput.json",
+                   help="the --json output of bench/eval_throughput.py")
+    p.add_argument("--readme", type=cli.replaceable_file, default=REPO / "README.md",
+                   help="the doc whose bench-tables block is rewritten")
+    p.add_argument("--check", action="store_true", help="exit 1 if the README's tables differ from the JSON")
+    return p
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("--latency", type=Path, default=REPO / "docs/results/bench/latency.json")
-    p.add_argument("--eval", type=Path, default=REPO / "docs/results/bench/eval_throughput.json")
-    p.add_argument("--readme", type=Path, default=REPO / "README.md")
-    p.add_argument("--check", action="store_true", help="exit 1 if the README's tables differ from the JSON")
-    args = p.parse_args()
+    args = build_parser().parse_args()
     text = args.readme.read_text()
     new = fill_block(text, START, END, render(args.latency, args.eval))
     if new is None:
-        print(f"{args.readme} has no {START} ... {END} block to fill", file=sys.stderr)
-        return 1
+        raise StampError(f"{args.readme} has no {START} ... {END} block to fill: add the markers where the tables go")
     if args.check:
         if new != text:
             print(f"{args.readme}'s benchmark tables differ from {args.latency} / {args.eval}; "
                   "run `python scripts/bench_tables.py` and commit", file=sys.stderr)
             return 1
         return 0
-    write_text_atomic(args.readme, new)
+    replace_file(args.readme, new.encode())
     print(f"wrote the benchmark tables of {args.readme}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run_main(main)

@@ -22,10 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from stamp_ms import cli
 from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
 from stamp_ms.cli import DefaultsHelpFormatter
 from stamp_ms.doc_blocks import fill_block
-from train.study_rules import success_drop
+from stamp_ms.errors import StampError
+from train.study_rules import replace_file, success_drop
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -125,20 +127,32 @@ def table(rows: list[dict], args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+MARKERS = ("<!-- study table: scripts/stretch_study.py -->", "<!-- end study table -->")
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter)
-    p.add_argument("--tasks", nargs="+", default=["button-press", "drawer-open"])
-    p.add_argument("--stretches", nargs="+", type=int, default=[1, 4, 16])
-    p.add_argument("--seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--steps", type=int, default=200)
-    p.add_argument("--batch-size", type=int, default=32, help="windows per batch, the same for every stretch")
-    p.add_argument("--episodes", type=int, default=12, help="demos collected per task")
-    p.add_argument("--valid-fraction", type=float, default=0.17, help="share of demos held out for the action MSE")
-    p.add_argument("--eval-episodes", type=int, default=20)
-    p.add_argument("--out", type=Path, default=Path("runs/stretch_study"))
+    p.add_argument("--tasks", nargs="+", default=["button-press", "drawer-open"], help="MetaWorld tasks, each its own demos")
+    p.add_argument("--stretches", nargs="+", type=cli.positive_int, default=[1, 4, 16],
+                   help="stretch lengths to compare (1: i.i.d. windows, the reference)")
+    p.add_argument("--seeds", nargs="+", type=cli.seed, default=[0], help="training seeds; a verdict needs 2 or more")
+    p.add_argument("--steps", type=cli.positive_int, default=200, help="optimiser steps per run, the same for every stretch")
+    p.add_argument("--batch-size", type=cli.positive_int, default=32, help="windows per batch, the same for every stretch")
+    p.add_argument("--episodes", type=cli.Integer(2), default=12, help="demos collected per task")
+    p.add_argument("--valid-fraction", type=cli.Real(0.0, 1.0, low_open=True, high_open=True), default=0.17,
+                   help="share of demos held out for the action MSE")
+    p.add_argument("--eval-episodes", type=cli.positive_int, default=20, help="fresh episodes per run for the success rate")
+    p.add_argument("--out", type=cli.output_dir, default=Path("runs/stretch_study"),
+                   help="folder of the demos, the runs and study.json; a rerun skips finished runs")
     p.add_argument("--report-only", action="store_true", help="tabulate the finished runs (others: 'not run'), start none")
-    p.add_argument("--markdown", type=Path, help="write the table here (between the study markers)")
-    args = p.parse_args()
+    p.add_argument("--markdown", type=cli.replaceable_file, help="write the table here (between the study markers)")
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
+    if args.markdown and fill_block(args.markdown.read_text(), *MARKERS, "") is None:  # before hours of runs, not after
+        raise StampError(f"{args.markdown} lacks the markers {MARKERS[0]} ... {MARKERS[1]}: add them where the table goes")
     args.out = args.out.resolve()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = study(args)
@@ -147,14 +161,10 @@ def main() -> int:
     text = table(rows, args)
     print(text)
     if args.markdown:
-        start, end = "<!-- study table: scripts/stretch_study.py -->", "<!-- end study table -->"
-        doc = fill_block(args.markdown.read_text(), start, end, text)
-        if doc is None:
-            raise ValueError(f"{args.markdown} lacks the markers {start} ... {end}")
-        write_text_atomic(args.markdown, doc)
+        replace_file(args.markdown, fill_block(args.markdown.read_text(), *MARKERS, text).encode())
         print(f"wrote {args.markdown}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run_main(main)

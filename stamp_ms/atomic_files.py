@@ -14,6 +14,7 @@ import json
 import os
 import re
 import shutil
+import stat
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
@@ -91,11 +92,21 @@ def write_text_new(path: str | os.PathLike, text: str) -> Path:
     return path
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write `data` to `path` whole, keeping the mode of a file it replaces: the renamed temporary file would otherwise
+    bring the umask's (a read-only doc came back writable)."""
+    path = Path(path)
+    mode = stat.S_IMODE(path.stat().st_mode) if path.is_file() else None
+    path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
-        tmp.write_text(text)
-    return Path(path)
+        tmp.write_bytes(data)
+        if mode is not None:
+            tmp.chmod(mode)
+    return path
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    return write_bytes_atomic(path, text.encode())
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:

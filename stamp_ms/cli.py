@@ -158,6 +158,38 @@ class OutputPath(PathOption):
         return ["", str(f / "below-a-file")] + wrong_kind
 
 
+class NewFile(OutputPath):
+    """A file to create where none is (one there may be a study already under way): OutputPath's checks, then that."""
+
+    role = "new"
+
+    def __init__(self) -> None:
+        super().__init__("file")
+
+    def check(self, p: Path, text: str) -> None:
+        super().check(p, text)
+        if p.exists() or p.is_symlink():
+            raise argparse.ArgumentTypeError(f"{text} exists and was left as it is: remove it first, or give another path")
+
+    def bad_values(self, tmp: Path) -> list[str]:
+        return super().bad_values(tmp) + [str(sample_file(tmp))]
+
+
+class ReplaceableFile(ExistingPath):
+    """A file to rewrite (a doc whose generated block a script fills): it exists and can be read, and its folder takes
+    the new version, which is renamed into place."""
+
+    role = "replaceable"
+
+    def __init__(self) -> None:
+        super().__init__("file")
+
+    def check(self, p: Path, text: str) -> None:
+        super().check(p, text)
+        if not os.access(p.absolute().parent, os.W_OK | os.X_OK):
+            raise argparse.ArgumentTypeError(f"{p.absolute().parent} is not writable, so {text} cannot be replaced")
+
+
 def sample_file(tmp: Path) -> Path:
     """A file in `tmp` for bad_values (a file where a folder is expected)."""
     f = tmp / "a file"
@@ -181,6 +213,7 @@ fraction = Real(0.0, 1.0, high_open=True)
 probability = Real(0.0, 1.0)
 input_file, input_dir, input_path = (ExistingPath(k) for k in KINDS)
 output_file, output_dir, output_path = (OutputPath(k) for k in KINDS)
+new_file, replaceable_file = NewFile(), ReplaceableFile()
 
 
 class Device:

@@ -14,15 +14,13 @@ import argparse
 import io
 import json
 import math
-import os
-import stat
 import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from stamp_ms.atomic_files import atomic_path, write_failure, write_text_new
-from stamp_ms.cli import ExistingPath, OutputPath, input_dir, output_dir
+from stamp_ms.atomic_files import write_bytes_atomic, write_failure, write_text_new
+from stamp_ms.cli import input_dir, new_file, output_dir, replaceable_file
 from stamp_ms.doc_blocks import fill_block
 from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
@@ -232,30 +230,6 @@ class FileFromRule:
     text: Callable[[Runs, StudyConfig], str]
 
 
-class NewFile(OutputPath):
-    """A file to create where none is (one there may be a study already under way): OutputPath's checks, then that."""
-
-    role = "new"
-
-    def check(self, p: Path, text: str) -> None:
-        super().check(p, text)
-        if p.exists() or p.is_symlink():
-            raise argparse.ArgumentTypeError(f"{text} exists and was left as it is: remove it first, or give another path")
-
-
-class ReplaceableFile(ExistingPath):
-    """A file to rewrite: it exists and can be read (ExistingPath), and its folder takes the new version, which is
-    renamed into place."""
-
-    def check(self, p: Path, text: str) -> None:
-        super().check(p, text)
-        if not os.access(p.absolute().parent, os.W_OK | os.X_OK):
-            raise argparse.ArgumentTypeError(f"{p.absolute().parent} is not writable, so {text} cannot be replaced")
-
-
-new_file, replaceable_file = NewFile("file"), ReplaceableFile("file")
-
-
 def write_new_file(path: Path, text: str) -> None:
     """Write `text` to `path` whole, refusing what new_file refuses: a file that exists (it may be a study already
     under way), a folder, a path under a file or in a folder that cannot be written."""
@@ -272,15 +246,9 @@ def write_new_file(path: Path, text: str) -> None:
 
 
 def replace_file(path: Path, data: bytes) -> None:
-    """Write `data` to `path` whole (atomic_path), keeping the mode of the file it replaces: the renamed temporary
-    file would otherwise bring the umask's (a read-only doc came back writable)."""
+    """Write `data` to `path` whole, its mode kept (write_bytes_atomic); a failure says that the file is as it was."""
     try:
-        mode = stat.S_IMODE(path.stat().st_mode) if path.is_file() else None
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
-            tmp.write_bytes(data)
-            if mode is not None:
-                tmp.chmod(mode)
+        write_bytes_atomic(path, data)
     except OSError as e:
         raise StampError(write_failure(path, e, "it was left as it was", "run this again")) from e
 

@@ -3,6 +3,9 @@ nor its success rate says otherwise beyond noise."""
 
 import argparse
 import importlib.util
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 from tests.conftest import REPO
@@ -39,3 +42,12 @@ def test_a_success_rate_far_below_fails_the_verdict_even_with_equal_mse():
 def test_one_seed_gives_no_verdict():
     rs = rows({1: [0.30], 4: [0.50], 16: [0.60]}, {1: 0.3, 4: 0.3, 16: 0.3})
     assert verdicts(rs) == {1: "", 4: "", 16: ""}
+
+
+def test_a_markdown_without_the_markers_is_refused_before_any_run(tmp_path):
+    doc = tmp_path / "doc.md"
+    doc.write_text("no markers here\n")
+    r = subprocess.run([sys.executable, str(Path(REPO) / "scripts" / "stretch_study.py"), "--out", str(tmp_path / "study"),
+                        "--markdown", str(doc)], capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": REPO})
+    assert r.returncode == 2 and "lacks the markers" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["doc.md"] and doc.read_text() == "no markers here\n"

@@ -21,3 +21,13 @@ def test_write_text_new_never_replaces_a_file(tmp_path):
     with pytest.raises(FileExistsError):
         write_text_new(path, "b\n")  # no check beforehand: the link itself refuses
     assert path.read_text() == "a\n" and sorted(p.name for p in path.parent.iterdir()) == ["study.toml"]
+
+
+def test_a_replaced_file_keeps_its_mode(tmp_path):
+    path = tmp_path / "doc.md"
+    path.write_text("old")
+    path.chmod(0o444)
+    write_text_atomic(path, "new")
+    assert path.read_text() == "new" and path.stat().st_mode & 0o777 == 0o444
+    fresh = write_text_atomic(tmp_path / "fresh.md", "x")  # a new file takes the umask's mode, as open() gives it
+    assert fresh.stat().st_mode & 0o200

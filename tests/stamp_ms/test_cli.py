@@ -30,7 +30,8 @@ from tests.conftest import REPO
 
 COMMANDS = ["datagen/collect.py", "datagen/inspect_dataset.py", "datagen/convert.py", "datagen/recloud.py", "train/run.py",
             "train/eval.py", "train/study.py", "bench/collect_speed.py", "bench/eval_throughput.py", "bench/fps.py",
-            "bench/latency.py", "bench/maniskill.py", "bench/train_throughput.py"]
+            "bench/latency.py", "bench/maniskill.py", "bench/train_throughput.py",
+            "scripts/bench_tables.py", "scripts/stretch_study.py"]
 CHECKED = (Integer, Real, ExistingPath, OutputPath, Device)
 UNCHECKED = (int, float, Path, str)  # free text (task names) has type None and is checked where it is used
 
