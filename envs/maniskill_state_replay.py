@@ -18,7 +18,8 @@ import torch
 from envs.env_spec import EnvSpec
 from envs.maniskill_env import camera_images, dataset_env_args, sensor_camera_pose, spec_env_kwargs, state_layout
 from envs.maniskill_wrapper import PointCloudWrapper, cloud_empty
-from envs.state_replay import StateReplay, StoredDemo, device_type, stack_frames, states_at, waves
+from envs.state_replay import StateReplay, StoredDemo, stack_frames, states_at, waves
+from stamp_ms.cli import device_kind
 from stamp_ms.errors import EmptyCloudError, PointCloudError, StampError
 from stamp_ms.pointcloud import CameraPose
 
@@ -27,7 +28,7 @@ class ManiSkillStateReplay(StateReplay):
     """E scenes of one ManiSkill env observed as the spec says; `device` cpu is physx_cpu (E = 1), cuda[:K] physx_cuda[:K]."""
 
     def __init__(self, spec: EnvSpec, num_envs: int = 1, device: str = "cpu") -> None:
-        gpu = device_type(device) == "cuda"
+        gpu = device_kind(device) == "cuda"
         backend = f"physx_{device}" if gpu else "physx_cpu"
         render = {"render_backend": f"sapien_{device}"} if gpu and ":" in device else {}  # both on cuda:K
         self.spec, self.num_envs = spec, num_envs
@@ -38,7 +39,7 @@ class ManiSkillStateReplay(StateReplay):
 
     @classmethod
     def check(cls, num_envs: int, device: str) -> None:
-        if num_envs > 1 and device_type(device) != "cuda":
+        if num_envs > 1 and device_kind(device) != "cuda":
             raise StampError(f"--replay-envs {num_envs} needs ManiSkill's GPU simulation (--device cuda): its CPU "
                              "simulation holds one scene per process")
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from envs.env_spec import EnvSpec
 from envs.registry import batched_replay_class
+from stamp_ms.cli import device_kind
 from stamp_ms.errors import StampError
 from stamp_ms.pointcloud import CameraPose
 
@@ -25,14 +26,6 @@ from stamp_ms.pointcloud import CameraPose
 class StoredDemo:
     record: dict[str, Any]  # the demo's episode_record: the variation to reset to (its seed)
     states: np.ndarray  # (T, D) flat simulator states, one per observation
-
-
-def device_type(device: str) -> str:
-    """cpu or cuda, from `cpu` or `cuda[:K]`; anything else is refused."""
-    kind, _, index = device.partition(":")
-    if device == "cpu" or (kind == "cuda" and (not index or index.isdigit())):
-        return kind
-    raise StampError(f"device {device!r} is not cpu or cuda[:K]")
 
 
 def stack_frames(frames: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -89,7 +82,7 @@ class AdapterStateReplay(StateReplay):
 
     @classmethod
     def check(cls, num_envs: int, device: str) -> None:
-        if num_envs != 1 or device_type(device) != "cpu":
+        if num_envs != 1 or device_kind(device) != "cpu":
             raise StampError("this suite replays stored states one demo at a time on the CPU (only ManiSkill observes many "
                              "scenes at once); leave --replay-envs at 1 and --device at cpu")
 

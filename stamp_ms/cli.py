@@ -216,6 +216,17 @@ output_file, output_dir, output_path = (OutputPath(k) for k in KINDS)
 new_file, replaceable_file = NewFile(), ReplaceableFile()
 
 
+DEVICE_FORM = re.compile(r"cpu|cuda(:[0-9]+)?")
+
+
+def device_kind(device: str) -> str:
+    """cpu or cuda, from `cpu` or `cuda[:K]` (the form --device takes); anything else is refused. For code that gets a
+    device from elsewhere than a command line (a replay's caller)."""
+    if not DEVICE_FORM.fullmatch(device):
+        raise StampError(f"device {device!r} is not cpu or cuda[:K]")
+    return device.partition(":")[0]
+
+
 class Device:
     """`cpu` or `cuda[:K]`, a CUDA device only where this machine has it: a typo or a missing GPU is refused while
     parsing, before a run folder, an output file or a worker exists (torch would refuse it later, with a traceback).
@@ -226,7 +237,7 @@ class Device:
         self.__name__ = "device"
 
     def __call__(self, text: str) -> str:
-        if not re.fullmatch(r"cpu|cuda(:[0-9]+)?", text):
+        if not DEVICE_FORM.fullmatch(text):
             raise argparse.ArgumentTypeError(f"expected cpu or cuda[:K] (K a GPU's index), got {text!r}")
         kind, colon, index = text.partition(":")
         if kind == "cuda" and _paths_checked:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from envs.env_spec import EnvSpec
-from envs.state_replay import StoredDemo, device_type, make_state_replay, states_at, waves
+from envs.state_replay import StoredDemo, make_state_replay, states_at, waves
 from stamp_ms.errors import StampError
 
 
@@ -35,10 +35,3 @@ def test_maniskill_on_the_cpu_refuses_more_than_one_scene_before_building_anythi
     spec = EnvSpec.suite_default("maniskill", "PickCube-v1")
     with pytest.raises(StampError, match="--replay-envs 2 needs ManiSkill's GPU simulation"):
         make_state_replay(spec, 2, "cpu")
-
-
-def test_a_device_is_cpu_or_cuda_with_an_optional_index():
-    assert [device_type(d) for d in ("cpu", "cuda", "cuda:1")] == ["cpu", "cuda", "cuda"]
-    for bad in ("gpu", "cuda:x", "cpu:0", ""):
-        with pytest.raises(StampError, match="is not cpu or cuda"):
-            device_type(bad)
