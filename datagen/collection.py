@@ -27,7 +27,7 @@ from envs import PointCloudEnv
 from envs.base import ExpertFailed, StepResult
 from envs.env_spec import EnvSpec
 from envs.seeding import episode_seed
-from stamp_ms.atomic_files import is_disk_full, write_text_atomic
+from stamp_ms.atomic_files import write_text_atomic
 from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import (
     Episode,
@@ -275,16 +275,9 @@ def collect(
     """Collect until `out` holds `episodes` successful demos; resumes whatever was done before.
 
     One writer per output: a second collection into the same `out` refuses at once, naming this one."""
-    with exclusive_output(out, "a collection"):
-        try:
-            return _collect(cfg, Path(out), episodes, workers=workers, max_attempts=max_attempts,
-                            valid_fraction=valid_fraction, command=command, progress=progress)
-        except Exception as e:
-            PartsDir(Path(out)).folder.remove_if_unused()  # refused before its first attempt (a bad --camera): nothing left
-            if not (isinstance(e, OSError) and is_disk_full(e)):
-                raise
-            raise StampError(f"the disk is full ({e}). Finished attempts are kept in {PartsDir(Path(out)).root} and "
-                             f"{out} is untouched; free space and run the same command again to resume.") from e
+    with exclusive_output(out, "a collection"), PartsDir(Path(out)).folder.failures_explained(out, "attempts"):
+        return _collect(cfg, Path(out), episodes, workers=workers, max_attempts=max_attempts,
+                        valid_fraction=valid_fraction, command=command, progress=progress)
 
 
 class _Attempts:

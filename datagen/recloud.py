@@ -33,7 +33,6 @@ from datagen.obs_options import add_observation_arguments, add_replay_arguments,
 from envs import ObsConfig, suite_class
 from envs.env_spec import obs_to_dict
 from envs.state_replay import StoredDemo, make_state_replay, replay_class
-from stamp_ms.atomic_files import is_disk_full
 from stamp_ms.cli import DefaultsHelpFormatter, input_file, output_file, run_main
 from stamp_ms.config_diff import config_differences
 from stamp_ms.data.hdf5_format import (
@@ -267,15 +266,8 @@ def recloud(src: Source, obs: ObsConfig, out: Path, *, command: str = "", replay
     if out.resolve() == src.path.resolve():
         raise StampError(f"--out {out} is the input file; the input is never modified. Choose another --out.")
     replay_class(src.cfg.suite).check(replay_envs, device)  # before the parts folder exists
-    with exclusive_output(out, "a recloud"):
-        try:
-            return _recloud(src, obs, out, command, replay_envs, device, progress)
-        except Exception as e:
-            RecloudParts(out).folder.remove_if_unused()  # refused before the first demo (a bad --camera): nothing left behind
-            if not (isinstance(e, OSError) and is_disk_full(e)):
-                raise
-            raise StampError(f"the disk is full ({e}). Finished demos are kept in {RecloudParts(out).root} and "
-                             f"{out} is untouched; free space and run the same command again to resume.") from e
+    with exclusive_output(out, "a recloud"), RecloudParts(out).folder.failures_explained(out, "demos"):
+        return _recloud(src, obs, out, command, replay_envs, device, progress)
 
 
 def _recloud(src: Source, obs: ObsConfig, out: Path, command: str, replay_envs: int, device: str,

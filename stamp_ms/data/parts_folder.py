@@ -8,13 +8,15 @@ resume with other settings is refused, because its pieces would not belong in on
 from __future__ import annotations
 
 import json
+import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
-from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms.atomic_files import is_disk_full, write_text_atomic
 from stamp_ms.config_diff import config_differences
-from stamp_ms.errors import DatasetError
+from stamp_ms.errors import DatasetError, StampError
 
 SETTINGS = "settings.json"
 
@@ -62,3 +64,20 @@ class PartsFolder:
         that no other run is filling the folder."""
         if self.exists() and not self.parts():
             self.remove()
+
+    @contextmanager
+    def failures_explained(self, out: str | os.PathLike, pieces: str) -> Iterator[None]:
+        """Around a whole run that writes `out` through this folder (its lock held): on any failure the folder goes if
+        it holds no finished part (remove_if_unused); a full disk becomes an error that says what was kept of the
+        finished `pieces` ("attempts", "demos") and that `out` is untouched."""
+        try:
+            yield
+        except Exception as e:
+            self.remove_if_unused()
+            if not (isinstance(e, OSError) and is_disk_full(e)):
+                raise
+            if self.exists():
+                kept, then = f"Finished {pieces} are kept in {self.root}", "run the same command again to resume"
+            else:
+                kept, then = f"None of the {pieces} had finished, so nothing was kept", "run the same command again"
+            raise StampError(f"the disk is full ({e}). {kept} and {out} is untouched; free space and {then}.") from e
