@@ -67,14 +67,20 @@ def read_runs(out: Path, cfg: StudyConfig) -> Runs:
                         if (record := _record(folder / name, this)) is not None:
                             (_read_results if stage == "train" else _read_eval)(record, r)
                     except _BadRecord as e:
-                        raise StampError(f"{folder / name}: {e}; remove it and rerun its {stage} stage "
-                                         f"(train/study.py run {out / 'study.toml'} --out {out})") from None
+                        advice = e.advice or (f"remove it and rerun its {stage} stage "
+                                              f"(train/study.py run {out / 'study.toml'} --out {out})")
+                        raise StampError(f"{folder / name}: {e}; {advice}") from None
                 runs[variant].append(r)
     return runs
 
 
 class _BadRecord(Exception):
-    """What is wrong with a run's record; read_runs adds its path and what to do."""
+    """What is wrong with a run's record; read_runs adds its path and what to do: `advice` where a rerun of its stage
+    would not help, else that rerun."""
+
+    def __init__(self, what: str, advice: str = "") -> None:
+        super().__init__(what)
+        self.advice = advice
 
 
 _MISSING = object()
@@ -101,7 +107,11 @@ def _record(path: Path, this: dict[str, Any]) -> dict[str, Any] | None:
 
 def _read_results(results: dict[str, Any], r: Run) -> None:
     """results.json's held-out MSE curve into `r`: at least one evaluation, at increasing steps, each a finite MSE >= 0."""
-    held = _field(results, "held_out", lambda v: isinstance(v, list) and bool(v), "a list of held-out evaluations")
+    held = _field(results, "held_out", lambda v: isinstance(v, list), "a list of held-out evaluations")
+    if not held:  # its dataset has no held-out demos: a rerun measures nothing again
+        raise _BadRecord("held_out is [], the run measured no held-out action MSE because its dataset holds no held-out "
+                         "demos (mask/valid)", "give the study's [collect] a valid-fraction above 0 (1 demo of 10 at "
+                         "0.1) and run the study into a new --out")
     for i, h in enumerate(held):
         where = f"held_out[{i}]"
         if not isinstance(h, dict):

@@ -88,7 +88,6 @@ def _held_out(**entry) -> dict:
     (b"\xff\xfe{}", "is not valid JSON"),
     ({"policy": "dp3"}, r"held_out is missing \(a list of held-out evaluations expected\)"),
     ({"held_out": 5}, "held_out is 5, not a list of held-out evaluations"),  # TypeError before
-    ({"held_out": []}, r"held_out is \[\], not a list"),
     ({"held_out": [5]}, r"held_out\[0\] is 5, not an object with step and val_action_mse"),
     ({"held_out": [{"epoch": 2, "val_action_mse": 0.5}]}, r"held_out\[0\].step is missing"),  # KeyError before
     (_held_out(val_action_mse=float("nan")), r"held_out\[0\].val_action_mse is NaN, not a finite number >= 0"),
@@ -106,6 +105,14 @@ def test_a_broken_results_json_is_an_error_naming_it(tmp_path, results, why):
         read_runs(tmp_path, _cfg())
     assert str(e.value).startswith(f"{run / 'results.json'}: ")
     assert str(e.value).endswith(f"remove it and rerun its train stage (train/study.py run {tmp_path / 'study.toml'} --out {tmp_path})")
+
+
+def test_a_run_without_held_out_demos_says_to_hold_some_out_not_to_rerun(tmp_path):
+    run = _study(tmp_path, results={**GOOD_RESULTS, "held_out": []})
+    with pytest.raises(StampError) as e:
+        read_runs(tmp_path, _cfg())
+    assert str(e.value).startswith(f"{run / 'results.json'}: held_out is [], the run measured no held-out action MSE")
+    assert "valid-fraction above 0" in str(e.value) and "rerun" not in str(e.value)
 
 
 @pytest.mark.parametrize("ev, why", [
