@@ -187,18 +187,26 @@ class PartsDir:
 _worker_env: PointCloudEnv | None = None
 _worker_cfg: CollectConfig | None = None
 _worker_parts: PartsDir | None = None
+_worker_failure: Exception | None = None  # what building the environment raised in a pool worker
 
 
 def _init_worker(cfg: CollectConfig, out: str, parent_pid: int | None = None) -> None:
-    global _worker_env, _worker_cfg, _worker_parts
+    global _worker_env, _worker_cfg, _worker_parts, _worker_failure
     if parent_pid is not None:
         die_with_parent(parent_pid)
     _worker_cfg = cfg
     _worker_parts = PartsDir(Path(out))
-    _worker_env = cfg.make()
+    try:
+        _worker_env = cfg.make()
+    except Exception as e:  # a bad --camera: in a pool worker it is raised by the first attempt, since an
+        if parent_pid is None:  # initializer's error only breaks the pool (BrokenProcessPool, the cause lost)
+            raise
+        _worker_failure = e
 
 
 def _run_attempt(attempt: int) -> AttemptResult:
+    if _worker_failure is not None:
+        raise _worker_failure
     assert _worker_env is not None and _worker_cfg is not None and _worker_parts is not None
     t0 = time.perf_counter()
     ep = run_expert_episode(_worker_env, _worker_cfg, attempt)

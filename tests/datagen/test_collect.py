@@ -131,10 +131,11 @@ def test_a_camera_the_model_lacks_leaves_no_parts_folder_and_keeps_finished_atte
     a parts folder that holds nothing but its settings, and keeps one that holds a finished attempt (the resume)."""
     bad = ("--task", "reach", "--episodes", "1", "--max-steps", "100", "--camera", "nosuchcam")
     says = "error: camera 'nosuchcam' is not in this model; cameras: "
-    fresh = tmp_path / "fresh"
-    r = run_cli("collect", *bad, "--out", fresh / "x.h5")
-    assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
-    assert list(fresh.iterdir()) == []
+    for workers in ("1", "2"):  # in worker processes too: an initializer's error gave BrokenProcessPool's traceback
+        fresh = tmp_path / f"fresh-{workers}"
+        r = run_cli("collect", *bad, "--workers", workers, "--out", fresh / "x.h5")
+        assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert list(fresh.iterdir()) == []
     out = tmp_path / "resumed" / "x.h5"
     cfg = CollectConfig.suite_default("metaworld", "reach", max_steps=100)
     parts = PartsDir(out)
