@@ -61,7 +61,8 @@ def recorded_settings(stage: Stage, rec: dict[str, Any]) -> dict[str, Any]:
 
 
 def outputs_valid(stage: Stage, out: Path) -> bool:
-    """The dataset holds its demos; results.json / eval.json exist, parse and name this run."""
+    """The dataset holds its demos; results.json / eval.json exist, parse and name this run (an evaluation: its seed
+    and the checkpoint it read, so one copied from another variant's folder is not taken as done)."""
     try:
         if stage.kind == "collect":
             from stamp_ms.data import read_info
@@ -74,7 +75,8 @@ def outputs_valid(stage: Stage, out: Path) -> bool:
             checkpoint = (run / "latest.pt").is_file() or read_json(run / "eval.json").get("complete", False)
             return checkpoint and r["policy"] == argv_value(stage, "--policy") and r["seed"] == int(argv_value(stage, "--seed"))
         r = json.loads((out / argv_value(stage, "--json")).read_text())
-        return bool(r.get("complete")) and r.get("seed") == int(argv_value(stage, "--seed"))
+        return (r.get("complete") is True and r.get("seed") == int(argv_value(stage, "--seed"))
+                and r.get("checkpoint") == argv_value(stage, "--ckpt"))
     except Exception:  # missing, corrupt (DatasetError, JSON) or another run's: not valid
         return False
 

@@ -202,6 +202,21 @@ def test_done_means_same_settings_same_inputs_and_valid_outputs(tmp_path):
     assert state_on_disk(train(edited), tmp_path)[0] == "changed"
 
 
+def test_an_evaluation_is_done_only_with_its_own_seed_and_checkpoint(tmp_path):
+    stages = plan_stages(load_study(SMOKE), "cpu")
+    train = next(s for s in stages if s.id.startswith("train-") and "stamp" in s.id)
+    ev = next(s for s in stages if s.kind == "eval" and s.needs == (train.id,))
+    fake_finished_training(tmp_path, train)
+    write_json_atomic(record_path(train.id, tmp_path), {**read_json(record_path(train.id, tmp_path)), "finished": "t1"})
+    write_json_atomic(record_path(ev.id, tmp_path), {"settings": ev.settings, "inputs": {train.id: "t1"}})
+    report = tmp_path / ev.argv[ev.argv.index("--json") + 1]
+    good = {"complete": True, "seed": int(ev.argv[ev.argv.index("--seed") + 1]), "checkpoint": ev.argv[ev.argv.index("--ckpt") + 1]}
+    for record, state in ((good, "done"), ({**good, "checkpoint": "runs/elsewhere/latest.pt"}, "todo"),
+                          ({**good, "seed": good["seed"] + 1}, "todo"), ({**good, "complete": "yes"}, "todo")):
+        write_json_atomic(report, record)
+        assert state_on_disk(ev, tmp_path)[0] == state, record
+
+
 def test_table_i_averages_tasks_per_seed_and_never_over_holes(tmp_path):
     cfg = load_study(SMOKE)
     cfg.seeds = [0, 1]
