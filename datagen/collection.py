@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import ExitStack
@@ -196,12 +197,25 @@ def _init_worker(cfg: CollectConfig, out: str, parent_pid: int | None = None) ->
         die_with_parent(parent_pid)
     _worker_cfg = cfg
     _worker_parts = PartsDir(Path(out))
+    # A bad --camera fails here. In a pool worker (parent_pid given) the first attempt raises it: an initializer's
+    # error only breaks the pool (BrokenProcessPool, the cause lost).
     try:
         _worker_env = cfg.make()
-    except Exception as e:  # a bad --camera: in a pool worker it is raised by the first attempt, since an
-        if parent_pid is None:  # initializer's error only breaks the pool (BrokenProcessPool, the cause lost)
+    except Exception as e:
+        if parent_pid is None:
             raise
-        _worker_failure = e
+        _worker_failure = e if _survives_pickling(e) else StampError(f"building the environment failed: "
+                                                                       f"{type(e).__name__}: {e}")
+
+
+def _survives_pickling(e: Exception) -> bool:
+    """Whether `e` reaches the parent as itself: one that does not unpickle there (an __init__ with other arguments
+    than its args) breaks the pool again."""
+    try:
+        pickle.loads(pickle.dumps(e))
+    except Exception:
+        return False
+    return True
 
 
 def _run_attempt(attempt: int) -> AttemptResult:

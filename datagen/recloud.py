@@ -51,6 +51,7 @@ from stamp_ms.data.hdf5_format import (
     write_demo_copy,
 )
 from stamp_ms.data.parts_folder import PartsFolder
+from stamp_ms.devices import device_kind
 from stamp_ms.errors import DatasetError, StampError
 from stamp_ms.output_lock import exclusive_output
 from stamp_ms.provenance import package_versions, provenance
@@ -132,12 +133,7 @@ def check_copied_values(path: Path, demos: list[str]) -> None:
 def recloud_settings(src: Source, obs: ObsConfig, device: str = "cpu") -> dict[str, Any]:
     """What decides the output: the source's bytes, the new observation config and whether the GPU renders (its clouds
     equal the CPU's only up to float32 ties, so one output is not made of both); checked on resume."""
-    return {"recloud_of": src.sha256, "obs": obs_to_dict(obs), "device": device_kind(device)}
-
-
-def device_kind(device: str) -> str:
-    """cpu or cuda: what a resumed recloud must render on (which CUDA device does not matter)."""
-    return device.split(":")[0]
+    return {"recloud_of": src.sha256, "obs": obs_to_dict(obs), "device": device_kind(device)}  # which GPU does not matter
 
 
 def migrated_settings(settings: dict[str, Any]) -> dict[str, Any]:

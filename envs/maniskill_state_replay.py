@@ -19,7 +19,7 @@ from envs.env_spec import EnvSpec
 from envs.maniskill_env import camera_images, dataset_env_args, sensor_camera_pose, spec_env_kwargs, state_layout
 from envs.maniskill_wrapper import PointCloudWrapper, cloud_empty
 from envs.state_replay import StateReplay, StoredDemo, stack_frames, states_at, waves
-from stamp_ms.cli import device_kind
+from stamp_ms.devices import device_kind
 from stamp_ms.errors import EmptyCloudError, PointCloudError, StampError
 from stamp_ms.pointcloud import CameraPose
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from envs.env_spec import EnvSpec
 from envs.registry import batched_replay_class
-from stamp_ms.cli import device_kind
+from stamp_ms.devices import device_kind
 from stamp_ms.errors import StampError
 from stamp_ms.pointcloud import CameraPose
 

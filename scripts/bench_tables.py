@@ -5,7 +5,9 @@
 
 Rewrites what stands between `<!-- bench-tables:start -->` and `<!-- bench-tables:end -->` in the
 README from `bench/latency.py --json` and `bench/eval_throughput.py --json` outputs (each carries
-the command that made it). `--check` changes nothing and exits 1 where the README differs (a test runs it).
+the command that made it). `--check` changes nothing and exits 1 where the README differs (a test runs
+it); a README without the block, or a JSON file that is not a benchmark's output, is an error (exit 2)
+that says what to do.
 """
 
 from __future__ import annotations
@@ -16,10 +18,10 @@ import sys
 from pathlib import Path
 
 from stamp_ms import cli
+from stamp_ms.atomic_files import replace_file
 from stamp_ms.cli import DefaultsHelpFormatter
-from stamp_ms.doc_blocks import fill_block
+from stamp_ms.doc_blocks import filled_doc
 from stamp_ms.errors import StampError
-from train.study_rules import replace_file
 
 REPO = Path(__file__).resolve().parents[1]
 START, END = "<!-- bench-tables:start -->", "<!-- bench-tables:end -->"
@@ -57,22 +59,33 @@ def eval_table(d: dict) -> str:
     return "\n".join(out + ["", "; ".join(ratios) + "."] if ratios else out)
 
 
-def render(latency: Path, evaluation: Path) -> str:
+def read_bench(path: Path, keys: tuple[str, ...]) -> dict:
+    """A benchmark's --json output, with the keys its table reads; anything else is refused with what to rerun."""
     try:
-        return "\n\n".join([latency_tables(json.loads(latency.read_text())), eval_table(json.loads(evaluation.read_text()))])
-    except (ValueError, KeyError, TypeError, IndexError) as e:  # JSON that is not what the benchmark writes
-        raise StampError(f"{latency} or {evaluation} is not the --json output of bench/latency.py and "
-                         f"bench/eval_throughput.py ({type(e).__name__}: {e}): rerun the benchmark with --json") from None
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise StampError(f"{path} cannot be read as JSON ({e}): rerun its benchmark with --json") from None
+    missing = [k for k in keys if not isinstance(d, dict) or k not in d]
+    if missing:
+        raise StampError(f"{path} lacks {', '.join(missing)}: it is not the --json output of the benchmark its table is "
+                         "made from; rerun that benchmark with --json")
+    return d
+
+
+def render(latency: Path, evaluation: Path) -> str:
+    return "\n\n".join([latency_tables(read_bench(latency, ("command", "device", "num_points", "rows", "ratios"))),
+                        eval_table(read_bench(evaluation, ("command", "cpus", "suite", "task", "workers", "rows")))])
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("--latency", type=cli.input_file, default=REPO / "docs/results/bench/latency.json",
+    # string defaults: argparse checks a default with its type only when it is a string
+    p.add_argument("--latency", type=cli.input_file, default=str(REPO / "docs/results/bench/latency.json"),
                    help="the --json output of bench/latency.py")
-    p.add_argument("--eval", type=cli.input_file, default=REPO / "docs/results/bench/eval_throughput.json",
+    p.add_argument("--eval", type=cli.input_file, default=str(REPO / "docs/results/bench/eval_throughput.json"),
                    help="the --json output of bench/eval_throughput.py")
-    p.add_argument("--readme", type=cli.replaceable_file, default=REPO / "README.md",
+    p.add_argument("--readme", type=cli.replaceable_file, default=str(REPO / "README.md"),
                    help="the doc whose bench-tables block is rewritten")
     p.add_argument("--check", action="store_true", help="exit 1 if the README's tables differ from the JSON")
     return p
@@ -80,17 +93,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
-    text = args.readme.read_text()
-    new = fill_block(text, START, END, render(args.latency, args.eval))
-    if new is None:
-        raise StampError(f"{args.readme} has no {START} ... {END} block to fill: add the markers where the tables go")
+    new = filled_doc(args.readme, (START, END), render(args.latency, args.eval))
     if args.check:
-        if new != text:
+        if new != args.readme.read_bytes():
             print(f"{args.readme}'s benchmark tables differ from {args.latency} / {args.eval}; "
                   "run `python scripts/bench_tables.py` and commit", file=sys.stderr)
             return 1
         return 0
-    replace_file(args.readme, new.encode())
+    replace_file(args.readme, new)
     print(f"wrote the benchmark tables of {args.readme}")
     return 0
 

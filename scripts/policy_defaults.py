@@ -10,12 +10,12 @@ file it is read from, are the ones below (spec §7: a baseline must be its repos
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-from stamp_ms.atomic_files import write_text_atomic
+from stamp_ms.atomic_files import replace_file
+from stamp_ms.cli import DefaultsHelpFormatter, run_main
 from stamp_ms.data import MinMaxNormalizer
 from stamp_ms.models import POLICIES, PolicyConfig, make_config, make_policy
 from train.trainer import TrainConfig
@@ -161,19 +161,24 @@ training ones (`--lr`, `--grad-clip`, `--bf16`, ...).
 {NOTES}"""
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--check", action="store_true", help="exit 1 if docs/baselines.md is not current")
-    args = p.parse_args()
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
     text = render()
     if args.check:
-        current = DOC.exists() and DOC.read_text() == text
+        current = DOC.exists() and DOC.read_text(encoding="utf-8") == text
         print(f"{DOC} is {'current' if current else 'out of date: run scripts/policy_defaults.py'}")
         return 0 if current else 1
-    write_text_atomic(DOC, text)
+    replace_file(DOC, text.encode("utf-8"))
     print(f"wrote {DOC}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

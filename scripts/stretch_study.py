@@ -23,11 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from stamp_ms import cli
-from stamp_ms.atomic_files import write_json_atomic, write_text_atomic
+from stamp_ms.atomic_files import replace_file, write_json_atomic, write_text_atomic
 from stamp_ms.cli import DefaultsHelpFormatter
-from stamp_ms.doc_blocks import fill_block
+from stamp_ms.data.hdf5_format import split_masks
+from stamp_ms.doc_blocks import filled_doc
 from stamp_ms.errors import StampError
-from train.study_rules import replace_file, success_drop
+from train.study_rules import success_drop
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -142,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--valid-fraction", type=cli.Real(0.0, 1.0, low_open=True, high_open=True), default=0.17,
                    help="share of demos held out for the action MSE")
     p.add_argument("--eval-episodes", type=cli.positive_int, default=20, help="fresh episodes per run for the success rate")
-    p.add_argument("--out", type=cli.output_dir, default=Path("runs/stretch_study"),
+    p.add_argument("--out", type=cli.output_dir, default="runs/stretch_study",
                    help="folder of the demos, the runs and study.json; a rerun skips finished runs")
     p.add_argument("--report-only", action="store_true", help="tabulate the finished runs (others: 'not run'), start none")
     p.add_argument("--markdown", type=cli.replaceable_file, help="write the table here (between the study markers)")
@@ -151,8 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
-    if args.markdown and fill_block(args.markdown.read_text(), *MARKERS, "") is None:  # before hours of runs, not after
-        raise StampError(f"{args.markdown} lacks the markers {MARKERS[0]} ... {MARKERS[1]}: add them where the table goes")
+    if args.markdown:
+        filled_doc(args.markdown, MARKERS, "")  # refused before hours of runs, not after
+    if not split_masks([f"demo_{i}" for i in range(args.episodes)], args.valid_fraction, 0)[1]:  # as collect splits
+        raise StampError(f"--valid-fraction {args.valid_fraction:g} of --episodes {args.episodes} holds out no demo (it "
+                         "rounds to 0, and one must train), so no run would measure a held-out MSE: give more episodes or "
+                         "a larger fraction")
     args.out = args.out.resolve()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = study(args)
@@ -161,7 +166,7 @@ def main() -> int:
     text = table(rows, args)
     print(text)
     if args.markdown:
-        replace_file(args.markdown, fill_block(args.markdown.read_text(), *MARKERS, text).encode())
+        replace_file(args.markdown, filled_doc(args.markdown, MARKERS, text))
         print(f"wrote {args.markdown}")
     return 0
 

@@ -85,7 +85,7 @@ def write_text_new(path: str | os.PathLike, text: str) -> Path:
     sweep_stale_temps(path)
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
     try:
-        tmp.write_text(text)
+        tmp.write_text(text, encoding="utf-8")
         os.link(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -93,10 +93,16 @@ def write_text_new(path: str | os.PathLike, text: str) -> Path:
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
-    """Write `data` to `path` whole, keeping the mode of a file it replaces: the renamed temporary file would otherwise
-    bring the umask's (a read-only doc came back writable)."""
+    """Write `data` to `path` whole, keeping the mode of a file it replaces (the renamed temporary file would otherwise
+    bring the umask's: a read-only doc came back writable). A symbolic link stays one: its target is what is
+    rewritten, as an editor would, not the link replaced by a copy."""
     path = Path(path)
-    mode = stat.S_IMODE(path.stat().st_mode) if path.is_file() else None
+    if path.is_symlink():
+        path = path.resolve()
+    try:
+        mode: int | None = stat.S_IMODE(os.stat(path).st_mode)
+    except FileNotFoundError:
+        mode = None
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
@@ -106,7 +112,16 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    return write_bytes_atomic(path, text.encode())
+    """write_bytes_atomic of `text` in UTF-8, whatever the locale (docs hold Δt; read them back with encoding="utf-8")."""
+    return write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def replace_file(path: Path, data: bytes) -> None:
+    """write_bytes_atomic for a command's output: a failure is a StampError that says the file is as it was."""
+    try:
+        write_bytes_atomic(path, data)
+    except OSError as e:
+        raise StampError(write_failure(path, e, "it was left as it was", "run this again")) from e
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:

@@ -11,12 +11,12 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import re
 import sys
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
 
+from stamp_ms.devices import DEVICE_FORM
 from stamp_ms.errors import StampError
 
 INT_MAX = 2**31 - 1  # counts, sizes and steps above this are typing mistakes (and overflow int32 tensors)
@@ -214,17 +214,6 @@ probability = Real(0.0, 1.0)
 input_file, input_dir, input_path = (ExistingPath(k) for k in KINDS)
 output_file, output_dir, output_path = (OutputPath(k) for k in KINDS)
 new_file, replaceable_file = NewFile(), ReplaceableFile()
-
-
-DEVICE_FORM = re.compile(r"cpu|cuda(:[0-9]+)?")
-
-
-def device_kind(device: str) -> str:
-    """cpu or cuda, from `cpu` or `cuda[:K]` (the form --device takes); anything else is refused. For code that gets a
-    device from elsewhere than a command line (a replay's caller)."""
-    if not DEVICE_FORM.fullmatch(device):
-        raise StampError(f"device {device!r} is not cpu or cuda[:K]")
-    return device.partition(":")[0]
 
 
 class Device:

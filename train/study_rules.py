@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from stamp_ms.atomic_files import write_bytes_atomic, write_failure, write_text_new
+from stamp_ms.atomic_files import replace_file, write_failure, write_text_new
 from stamp_ms.cli import input_dir, new_file, output_dir, replaceable_file
-from stamp_ms.doc_blocks import fill_block
+from stamp_ms.doc_blocks import filled_doc
 from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
 from train.study_plan import StudyConfig, load_study, plan_stages, run_dir
@@ -110,8 +110,9 @@ def _read_results(results: dict[str, Any], r: Run) -> None:
     held = _field(results, "held_out", lambda v: isinstance(v, list), "a list of held-out evaluations")
     if not held:  # its dataset has no held-out demos: a rerun measures nothing again
         raise _BadRecord("held_out is [], the run measured no held-out action MSE because its dataset holds no held-out "
-                         "demos (mask/valid)", "give the study's [collect] a valid-fraction above 0 (1 demo of 10 at "
-                         "0.1) and run the study into a new --out")
+                         "demos (mask/valid)", "give the study's [collect] a valid-fraction and episodes that hold one "
+                         "out (round(valid-fraction × episodes) ≥ 1, e.g. 0.1 of 10; datagen/collect.py says so when it "
+                         "holds none) and run the study into a new --out")
     for i, h in enumerate(held):
         where = f"held_out[{i}]"
         if not isinstance(h, dict):
@@ -255,14 +256,6 @@ def write_new_file(path: Path, text: str) -> None:
         raise StampError(write_failure(path, e, "nothing was written there", "run this again")) from e
 
 
-def replace_file(path: Path, data: bytes) -> None:
-    """Write `data` to `path` whole, its mode kept (write_bytes_atomic); a failure says that the file is as it was."""
-    try:
-        write_bytes_atomic(path, data)
-    except OSError as e:
-        raise StampError(write_failure(path, e, "it was left as it was", "run this again")) from e
-
-
 def read_study(out: Path, name: str) -> StudyConfig:
     """The study of the folder `out`, which must be the study `name` whose rule a script applies: another study's runs
     would read as "pending", or fail on a variant it lacks."""
@@ -274,21 +267,6 @@ def read_study(out: Path, name: str) -> StudyConfig:
         raise StampError(f"{study_file} holds the study {cfg.name!r}, but this script reads the study {name!r}: give the "
                          f"--out folder of train/study.py run studies/{name}.toml")
     return cfg
-
-
-def filled_doc(path: Path, markers: tuple[str, str], text: str) -> bytes:
-    """The doc at `path` with `text` between its markers, checked before any output is written."""
-    try:
-        doc = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as e:
-        raise StampError(f"{path} is not UTF-8 text ({e.reason} at byte {e.start}): give the markdown doc to fill") from None
-    except OSError as e:
-        raise StampError(f"{path} cannot be read ({e.strerror or e})") from None
-    filled = fill_block(doc, *markers, text)
-    if filled is None:
-        raise StampError(f"{path} lacks the markers {markers[0]} ... {markers[1]} (the start marker, then the end one): "
-                         "add them where the tables go")
-    return filled.encode("utf-8")
 
 
 def report_parser(doc: str, files: tuple[FileFromRule, ...] = ()) -> argparse.ArgumentParser:

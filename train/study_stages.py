@@ -69,16 +69,24 @@ def outputs_valid(stage: Stage, out: Path) -> bool:
 
             return read_info(out / argv_value(stage, "--out")).num_demos >= int(argv_value(stage, "--episodes"))
         if stage.kind == "train":
-            run = out / argv_value(stage, "--out")
+            rel = Path(argv_value(stage, "--out"))
+            run = out / rel
             r = json.loads((run / "results.json").read_text())
             # the checkpoint's only reader is the run's evaluation: once that is complete, a kept study (`keep`) has none
-            checkpoint = (run / "latest.pt").is_file() or read_json(run / "eval.json").get("complete", False)
+            checkpoint = (run / "latest.pt").is_file() or evaluation_complete(read_json(run / "eval.json"), rel / "latest.pt",
+                                                                              int(argv_value(stage, "--seed")))
             return checkpoint and r["policy"] == argv_value(stage, "--policy") and r["seed"] == int(argv_value(stage, "--seed"))
         r = json.loads((out / argv_value(stage, "--json")).read_text())
-        return (r.get("complete") is True and r.get("seed") == int(argv_value(stage, "--seed"))
-                and r.get("checkpoint") == argv_value(stage, "--ckpt"))
+        return evaluation_complete(r, Path(argv_value(stage, "--ckpt")), int(argv_value(stage, "--seed")))
     except Exception:  # missing, corrupt (DatasetError, JSON) or another run's: not valid
         return False
+
+
+def evaluation_complete(report: dict[str, Any], checkpoint: Path, seed: int) -> bool:
+    """eval.json says it finished every episode (true, not any truthy value), of this seed and checkpoint (paths relative
+    to the study folder, as its stages give them)."""
+    return (report.get("complete") is True and report.get("seed") == seed
+            and Path(report.get("checkpoint", "")) == checkpoint)
 
 
 def small_outputs(stage: Stage) -> list[str]:

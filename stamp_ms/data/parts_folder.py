@@ -79,5 +79,5 @@ class PartsFolder:
             if self.exists():
                 kept, then = f"Finished {pieces} are kept in {self.root}", "run the same command again to resume"
             else:
-                kept, then = f"None of the {pieces} had finished, so nothing was kept", "run the same command again"
+                kept, then = f"No new {pieces[:-1]} had finished, so no parts folder was kept", "run the same command again"
             raise StampError(f"the disk is full ({e}). {kept} and {out} is untouched; free space and {then}.") from e

@@ -159,7 +159,7 @@ def test_disk_full_while_collecting_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setattr(collection.PartsDir, "save", full)  # a full disk cannot be made here without root mounts
     cfg = CollectConfig("metaworld", "reach-v3", suite_class("metaworld").default_obs_config(), max_steps=5, env_options={})
     out = tmp_path / "full.h5"
-    with pytest.raises(StampError, match="the disk is full.*None of the attempts had finished, so nothing was kept.*"
+    with pytest.raises(StampError, match="the disk is full.*No new attempt had finished, so no parts folder was kept.*"
                                          "run the same command again"):
         collection.collect(cfg, out, 1)
     assert not out.exists() and not collection.PartsDir(out).exists()

@@ -51,3 +51,10 @@ def test_a_markdown_without_the_markers_is_refused_before_any_run(tmp_path):
                         "--markdown", str(doc)], capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": REPO})
     assert r.returncode == 2 and "lacks the markers" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["doc.md"] and doc.read_text() == "no markers here\n"
+
+
+def test_too_few_episodes_to_hold_one_out_are_refused_before_any_run(tmp_path):
+    r = subprocess.run([sys.executable, str(Path(REPO) / "scripts" / "stretch_study.py"), "--out", str(tmp_path / "study"),
+                        "--episodes", "2"], capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": REPO})
+    assert r.returncode == 2 and "holds out no demo" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []

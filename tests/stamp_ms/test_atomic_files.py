@@ -31,3 +31,15 @@ def test_a_replaced_file_keeps_its_mode(tmp_path):
     assert path.read_text() == "new" and path.stat().st_mode & 0o777 == 0o444
     fresh = write_text_atomic(tmp_path / "fresh.md", "x")  # a new file takes the umask's mode, as open() gives it
     assert fresh.stat().st_mode & 0o200
+
+
+def test_a_symlinked_file_stays_a_link_and_its_target_is_rewritten(tmp_path):
+    target = tmp_path / "docs" / "target.md"
+    target.parent.mkdir()
+    target.write_text("old")
+    target.chmod(0o640)
+    link = tmp_path / "link.md"
+    link.symlink_to(target)
+    write_text_atomic(link, "new Δt")
+    assert link.is_symlink() and target.read_text(encoding="utf-8") == "new Δt" and target.stat().st_mode & 0o777 == 0o640
+    assert sorted(p.name for p in target.parent.iterdir()) == ["target.md"]

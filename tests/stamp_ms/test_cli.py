@@ -22,12 +22,10 @@ from stamp_ms.cli import (
     OutputPath,
     Real,
     device,
-    device_kind,
     paths_unchecked,
     sample_file,
     sample_folder,
 )
-from stamp_ms.errors import StampError
 from tests.conftest import REPO
 
 COMMANDS = ["datagen/collect.py", "datagen/inspect_dataset.py", "datagen/convert.py", "datagen/recloud.py", "train/run.py",
@@ -202,10 +200,3 @@ def test_device_refuses_a_gpu_index_this_machine_lacks():
     assert device("cuda") == "cuda" and device(f"cuda:{n - 1}") == f"cuda:{n - 1}"
     with pytest.raises(argparse.ArgumentTypeError, match=f"has {n} CUDA device"):
         device(f"cuda:{n}")
-
-
-def test_device_kind_is_cpu_or_cuda_with_an_optional_index():
-    assert [device_kind(d) for d in ("cpu", "cuda", "cuda:1")] == ["cpu", "cuda", "cuda"]
-    for bad in ("gpu", "cuda:x", "cpu:0", ""):
-        with pytest.raises(StampError, match="is not cpu or cuda"):
-            device_kind(bad)

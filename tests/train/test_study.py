@@ -211,10 +211,12 @@ def test_an_evaluation_is_done_only_with_its_own_seed_and_checkpoint(tmp_path):
     write_json_atomic(record_path(ev.id, tmp_path), {"settings": ev.settings, "inputs": {train.id: "t1"}})
     report = tmp_path / ev.argv[ev.argv.index("--json") + 1]
     good = {"complete": True, "seed": int(ev.argv[ev.argv.index("--seed") + 1]), "checkpoint": ev.argv[ev.argv.index("--ckpt") + 1]}
-    for record, state in ((good, "done"), ({**good, "checkpoint": "runs/elsewhere/latest.pt"}, "todo"),
+    (report.parent / "latest.pt").unlink()  # a kept study: the train stage is done by its complete evaluation
+    for record, state in ((good, "done"), ({**good, "checkpoint": "./" + good["checkpoint"]}, "done"),
+                          ({**good, "checkpoint": "runs/elsewhere/latest.pt"}, "todo"),
                           ({**good, "seed": good["seed"] + 1}, "todo"), ({**good, "complete": "yes"}, "todo")):
         write_json_atomic(report, record)
-        assert state_on_disk(ev, tmp_path)[0] == state, record
+        assert state_on_disk(ev, tmp_path)[0] == state_on_disk(train, tmp_path)[0] == state, record
 
 
 def test_table_i_averages_tasks_per_seed_and_never_over_holes(tmp_path):

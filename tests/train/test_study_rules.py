@@ -112,7 +112,7 @@ def test_a_run_without_held_out_demos_says_to_hold_some_out_not_to_rerun(tmp_pat
     with pytest.raises(StampError) as e:
         read_runs(tmp_path, _cfg())
     assert str(e.value).startswith(f"{run / 'results.json'}: held_out is [], the run measured no held-out action MSE")
-    assert "valid-fraction above 0" in str(e.value) and "rerun" not in str(e.value)
+    assert "round(valid-fraction × episodes) ≥ 1" in str(e.value) and "rerun" not in str(e.value)
 
 
 @pytest.mark.parametrize("ev, why", [

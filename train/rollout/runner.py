@@ -106,6 +106,9 @@ class EvaluationAborted(StampError):
         super().__init__(message)
         self.partial = partial
 
+    def __reduce__(self) -> tuple:  # pickled with both arguments (an exception pickles its args only)
+        return type(self), (str(self), self.partial)
+
 
 class EnvSlots:
     """Per env: the episode it runs (-1: none) and that episode's running totals, written into the episode's result

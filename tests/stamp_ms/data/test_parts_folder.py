@@ -16,7 +16,7 @@ def test_a_full_disk_before_the_first_part_keeps_nothing_and_says_so(tmp_path):
     with pytest.raises(StampError) as e, folder.failures_explained(tmp_path / "out.h5", "attempts"):
         folder.open({"a": 1})
         raise FULL
-    assert "None of the attempts had finished, so nothing was kept" in str(e.value) and "resume" not in str(e.value)
+    assert "No new attempt had finished, so no parts folder was kept" in str(e.value) and "resume" not in str(e.value)
     assert not folder.exists()
 
 

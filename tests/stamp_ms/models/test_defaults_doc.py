@@ -10,4 +10,4 @@ def test_the_committed_defaults_table_is_generated_from_the_configs():
     spec = importlib.util.spec_from_file_location("policy_defaults", Path(REPO) / "scripts" / "policy_defaults.py")
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
-    assert script.DOC.read_text() == script.render(), "docs/baselines.md is out of date: run scripts/policy_defaults.py"
+    assert script.DOC.read_text(encoding="utf-8") == script.render(), "docs/baselines.md is out of date: run scripts/policy_defaults.py"
