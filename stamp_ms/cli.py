@@ -186,8 +186,9 @@ class ReplaceableFile(ExistingPath):
 
     def check(self, p: Path, text: str) -> None:
         super().check(p, text)
-        if not os.access(p.absolute().parent, os.W_OK | os.X_OK):
-            raise argparse.ArgumentTypeError(f"{p.absolute().parent} is not writable, so {text} cannot be replaced")
+        folder = p.resolve().parent  # a link's target is what is rewritten (write_bytes_atomic)
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise argparse.ArgumentTypeError(f"{folder} is not writable, so {text} cannot be replaced")
 
 
 def sample_file(tmp: Path) -> Path:
