@@ -20,6 +20,7 @@ from stamp_ms.devices import DEVICE_FORM
 from stamp_ms.errors import StampError
 
 INT_MAX = 2**31 - 1  # counts, sizes and steps above this are typing mistakes (and overflow int32 tensors)
+EPISODES_MAX = 100_000  # evaluation episodes: each gets its seed and result before the first runs (2**31 would take days)
 SEED_MAX = 2**32 - 1  # numpy's seed range
 
 
@@ -207,6 +208,7 @@ def sample_folder(tmp: Path) -> Path:
 positive_int = Integer(1)
 non_negative_int = Integer(0)
 seed = Integer(0, SEED_MAX)
+episode_count, episode_count_or_none = Integer(1, EPISODES_MAX), Integer(0, EPISODES_MAX)
 positive_float = Real(0.0, low_open=True)
 non_negative_float = Real(0.0)
 finite_float = Real()

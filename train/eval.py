@@ -16,13 +16,25 @@ that dies is restarted and its episodes rerun from their seeds.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 from stamp_ms.atomic_files import write_failure, write_json_atomic
 from stamp_ms.checkpoint import policy_from_checkpoint
-from stamp_ms.cli import DefaultsHelpFormatter, device, input_file, output_dir, output_file, positive_int, run_main, seed
+from stamp_ms.cli import (
+    DefaultsHelpFormatter,
+    device,
+    episode_count,
+    input_file,
+    output_dir,
+    output_file,
+    positive_int,
+    run_main,
+    seed,
+)
 from stamp_ms.errors import StampError
-from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec, runs_to_limit
+from train.rollout.evaluation import RolloutEvaluator, VideoWriteError, format_table, rollout_spec, runs_to_limit
 from train.rollout.runner import EvaluationAborted
 
 
@@ -30,13 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train/eval.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=DefaultsHelpFormatter)
     p.add_argument("--ckpt", type=input_file, required=True, help="latest.pt or best.pt written by train/run.py")
-    p.add_argument("--episodes", type=positive_int, default=100, help="episodes to run, each from its own seed")
+    p.add_argument("--episodes", type=episode_count, default=100, help="episodes to run, each from its own seed")
     p.add_argument("--num-envs", type=positive_int, default=8, help="parallel environments (capped at --episodes)")
     p.add_argument("--sim", choices=("auto", "workers", "gpu"), default="auto",
                    help="workers: one process per env; gpu: ManiSkill's GPU simulation (needs CUDA); auto: gpu for ManiSkill with --device cuda")
     p.add_argument("--seed", type=seed, default=0, help="selects the evaluation episodes (never the demos' variations)")
     p.add_argument("--video", type=output_dir, help="write MP4s (camera | point cloud) of the first --video-episodes episodes here")
-    p.add_argument("--video-episodes", type=positive_int, default=1, help="with --video: how many of the first episodes to record")
+    p.add_argument("--video-episodes", type=episode_count, default=1, help="with --video: how many of the first episodes to record")
     p.add_argument("--json", type=output_file, help="write the report here (success_rate, episodes, mean_episode_length, latency_ms, ...)")
     p.add_argument("--device", type=device, default="cpu", help="cpu or cuda[:K] (policy inference)")
     p.add_argument("--max-steps", type=positive_int,
@@ -49,10 +61,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+REPORT_MAX_BYTES = 64 << 20  # far above a report of thousands of episodes, far below a checkpoint of the paper preset
+
+
+def check_report_target(report: Path, ckpt: Path) -> None:
+    """--json replaces only an earlier report of this command: never the checkpoint it reads, a dataset, a training's
+    results.json or any other file (refused before the evaluation, which takes minutes)."""
+    if not report.exists():
+        return
+    if report.is_dir():
+        raise StampError(f"--json {report} is a folder; give a file name")
+    if report.samefile(ckpt):
+        raise StampError(f"--json {report} is the checkpoint --ckpt reads; give the report another name (nothing was written)")
+    try:
+        old = json.loads(report.read_bytes()) if report.stat().st_size <= REPORT_MAX_BYTES else None
+    except (OSError, ValueError):
+        old = None
+    if not (isinstance(old, dict) and "complete" in old and "success_rate" in old):
+        raise StampError(f"--json {report} exists and is not a report of train/eval.py; it was left as it is: give another "
+                         "path, or delete it first")
+
+
 def main() -> int:
     args = build_parser().parse_args()
-    if args.json and args.json.exists() and args.json.is_dir():
-        raise StampError(f"--json {args.json} is a folder; give a file name")
+    if args.json:
+        check_report_target(args.json, args.ckpt)
+    if args.video:
+        try:  # made now, not after the evaluation: a folder that cannot be made would lose the numbers
+            args.video.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise StampError(f"--video {args.video} cannot be made ({e.strerror or e}): give a folder that can be written; "
+                             "nothing was run") from None
     policy, ck = policy_from_checkpoint(args.ckpt, use_ema=not args.no_ema)
     spec = rollout_spec(ck, str(args.ckpt), args.max_steps)
     num_envs = min(args.num_envs, args.episodes)
@@ -71,7 +110,12 @@ def main() -> int:
                 write_json_atomic(args.json, {**e.partial.summary(), **meta, "complete": False, "error": str(e)})
                 raise StampError(f"{e}\nThe {len(e.partial.episodes)} finished episodes are in {args.json} (\"complete\": false).") from e
             raise
-        videos = ev.write_videos(result, args.video) if args.video else []
+        videos, video_error = [], None
+        if args.video:
+            try:
+                videos = ev.write_videos(result, args.video)
+            except VideoWriteError as e:  # said after the table and the report, which keep the numbers
+                video_error = e
     summary = result.summary()
     report = {**summary, **meta, "complete": True, "videos": [str(v) for v in videos]}
     print(format_table(summary, f"{policy.cfg.policy}/{policy.cfg.preset} on {spec.suite}/{spec.task}, seed {args.seed}, "
@@ -84,6 +128,8 @@ def main() -> int:
         except OSError as e:
             raise StampError(write_failure(args.json, e, "the table above holds the results", "run the same command again")) from e
         print(f"  report: {args.json}")
+    if video_error is not None:
+        raise StampError(f"{video_error} (the results are in the table above{' and ' + str(args.json) if args.json else ''})")
     return 0
 
 

@@ -25,6 +25,7 @@ if __name__ == "__main__":  # first, before torch: the program restarts on tcmal
 
 import argparse
 import json
+import math
 import os
 import sys
 from dataclasses import fields
@@ -37,6 +38,7 @@ from stamp_ms.cli import (
     DefaultsHelpFormatter,
     Real,
     device,
+    episode_count_or_none,
     fraction,
     input_file,
     non_negative_float,
@@ -54,7 +56,7 @@ from stamp_ms.errors import StampError
 from stamp_ms.models import POLICIES, UNET_PRESETS, Policy, PolicyConfig, make_config
 from stamp_ms.models.config import CHOICES
 from stamp_ms.output_lock import exclusive_output
-from train.rollout.evaluation import RolloutEvaluator, format_table, rollout_spec
+from train.rollout.evaluation import RolloutEvaluator, VideoWriteError, format_table, rollout_spec
 from train.trainer import TrainConfig, Trainer
 
 _STAMP = make_config("stamp")
@@ -88,11 +90,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "WANDB_MODE=offline logs without an account)")
     p.add_argument("--wandb-project", default="stamp-ms", help="W&B project (with --wandb)")
     r = p.add_argument_group("rollout evaluation (DP3 / FlowPolicy protocol)")
-    r.add_argument("--rollout-episodes", type=non_negative_int, help="episodes per evaluation (default 20 where the dataset says how to rebuild "
+    r.add_argument("--rollout-episodes", type=episode_count_or_none, help="episodes per evaluation (default 20 where the dataset says how to rebuild "
                    "its environment, as collect.py's files do; 0: held-out action error only)")
     r.add_argument("--rollout-envs", type=positive_int, default=min(8, os.cpu_count() or 1), help="environment worker processes")
-    r.add_argument("--final-episodes", type=non_negative_int, help="episodes of the final EMA weights for results.json (default 100 as above; 0: none)")
-    r.add_argument("--video-episodes", type=non_negative_int, default=1, help="videos of the final evaluation's first episodes, in OUT/videos")
+    r.add_argument("--final-episodes", type=episode_count_or_none, help="episodes of the final EMA weights for results.json (default 100 as above; 0: none)")
+    r.add_argument("--video-episodes", type=episode_count_or_none, default=1, help="videos of the final evaluation's first episodes, in OUT/videos")
     a = p.add_argument_group("model and ablations (paper Tables III, IV)")
     a.add_argument("--history", type=positive_int, default=7, help="L_0 history frames (3, 5 or 7); stamp only")
     a.add_argument("--no-pyramid", action="store_true", help="no memory pyramid: only the newest history token")
@@ -174,6 +176,8 @@ def parse_field_settings(items: list[str]) -> dict[str, Any]:
                 value = {"int": int, "float": float}.get(kind, str)(text)
         except ValueError:
             raise StampError(f"--policy-set {item!r}: {name} takes a {kind} value, got {text!r}") from None
+        if not all(math.isfinite(v) for v in (value if isinstance(value, tuple) else (value,)) if isinstance(v, float)):
+            raise StampError(f"--policy-set {item!r}: {name} must be a finite number (nan and inf are none)")
         out[name] = value
     return out
 
@@ -197,6 +201,10 @@ def train(args: argparse.Namespace, tcfg: TrainConfig, pcfg: PolicyConfig) -> in
     latest = args.out / "latest.pt"
     if latest.exists() and not args.resume:
         raise StampError(f"{latest} exists; pass --resume to continue it, or choose another --out (nothing was overwritten)")
+    if not latest.exists() and (done := [n for n in ("best.pt", "results.json") if (args.out / n).exists()]):
+        # another run's outputs (its latest.pt deleted to save space): a new run would leave them beside its own
+        raise StampError(f"{args.out} holds {' and '.join(done)} of an earlier run but no latest.pt to resume: a new run there "
+                         f"would mix the two. Choose another --out, or delete {', '.join(done)} first (nothing was changed)")
     evaluator = make_evaluator(args) if int(os.environ.get("RANK", 0)) == 0 else None
     try:
         trainer = Trainer(tcfg, pcfg, rollout_hook=rollout_hook(evaluator, args))
@@ -204,6 +212,10 @@ def train(args: argparse.Namespace, tcfg: TrainConfig, pcfg: PolicyConfig) -> in
             if not latest.exists():
                 raise StampError(f"--resume: {latest} does not exist")
             trainer.load(latest)
+            if trainer.state.step > trainer.total_steps:  # results.json would report more steps than asked
+                raise StampError(f"--resume: {latest} is at step {trainer.state.step}, past the {trainer.total_steps} steps "
+                                 "these options train; give --steps (or --epochs) at least that to continue or finish it, "
+                                 "or another --out (nothing was changed)")
         state = trainer.train()
         if trainer.rank == 0:
             last = state.history[-1] if state.history else {}
@@ -267,7 +279,11 @@ def write_results(trainer: Trainer, evaluator: RolloutEvaluator | None, args: ar
     if evaluator is not None and args.final_episodes:
         res = evaluator.run(trainer.ema.model, args.final_episodes, args.seed, record=range(args.video_episodes), desc="final evaluation")
         summary = res.summary()
-        videos = evaluator.write_videos(res, args.out / "videos")
+        try:
+            videos = evaluator.write_videos(res, args.out / "videos")
+        except VideoWriteError as e:  # the numbers still go into results.json
+            print(f"warning: {e}", file=sys.stderr)
+            videos = []
         results["final_ema"] = {
             "success_rate": summary["success_rate"], "episodes": summary["episodes"], "successes": summary["successes"],
             "mean_episode_length": summary["mean_episode_length"], "latency_ms": summary["latency_ms"],

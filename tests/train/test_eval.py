@@ -147,6 +147,37 @@ def test_a_bad_device_is_refused_before_anything_is_written(checkpoint, tmp_path
     assert list(tmp_path.iterdir()) == []
 
 
+def test_json_never_replaces_the_checkpoint_or_another_file(checkpoint, tmp_path):
+    """Probe 5: --json naming the checkpoint it read replaced it with the report (exit 0). Only an earlier report of
+    eval.py is replaced; anything else is refused before the evaluation."""
+    ckpt = tmp_path / "copy.pt"
+    ckpt.write_bytes(checkpoint.read_bytes())
+    notes = tmp_path / "notes.json"
+    notes.write_text('{"mine": 1}')
+    for target, says in ((ckpt, "is the checkpoint --ckpt reads"), (notes, "is not a report of train/eval.py")):
+        before = target.read_bytes()
+        r = run_eval("--ckpt", ckpt, "--episodes", 1, "--max-steps", 5, "--json", target, "--quiet")
+        assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert target.read_bytes() == before and "success rate" not in r.stdout
+    report = tmp_path / "eval.json"
+    for _ in range(2):  # an earlier report is replaced
+        r = run_eval("--ckpt", ckpt, "--episodes", 1, "--num-envs", 1, "--max-steps", 5, "--json", report, "--quiet")
+        assert r.returncode == 0 and json.loads(report.read_text())["complete"] is True, r.stderr
+
+
+def test_a_video_folder_is_made_before_the_evaluation_and_a_failed_video_keeps_the_numbers(checkpoint, tmp_path):
+    r = run_eval("--ckpt", checkpoint, "--episodes", 1, "--max-steps", 5, "--video", "/proc/videos", "--quiet")
+    assert r.returncode == 2 and "--video /proc/videos cannot be made" in r.stderr and "success rate" not in r.stdout, r.stderr
+    videos = tmp_path / "videos"
+    for outcome in ("success", "failure"):  # a folder where the video goes: its write fails after the episodes
+        (videos / f"reach-v3_episode000_{outcome}.mp4").mkdir(parents=True)
+    r = run_eval("--ckpt", checkpoint, "--episodes", 1, "--num-envs", 1, "--max-steps", 5, "--video", videos,
+                 "--json", tmp_path / "eval.json", "--quiet")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "0 of 1 videos were written" in r.stderr, r.stderr
+    assert "success rate" in r.stdout and json.loads((tmp_path / "eval.json").read_text())["complete"] is True
+    assert f"the results are in the table above and {tmp_path / 'eval.json'}" in r.stderr
+
+
 def test_ctrl_c_while_the_workers_start_prints_one_message(checkpoint):
     """Ctrl-C while the workers import (seconds on 2 cores): they ignore it from birth, the parent reports it. (The
     parent ignores it too while it hands a worker its start-up data: the press comes once the parent hears it again.)"""

@@ -137,6 +137,16 @@ def test_resume_with_other_training_options_is_refused(small_dataset, tmp_path):
     make_trainer(small_dataset, out, steps=6, save_every=5).load(out / "latest.pt")  # more steps, other save points
 
 
+def test_a_resume_with_fewer_steps_than_trained_is_refused(small_dataset, tmp_path):
+    """Probe 5: --steps 2 on a checkpoint at step 3 exited 0, training nothing and rewriting results.json."""
+    out = tmp_path / "run"
+    assert train_cli("--data", small_dataset, "--out", out, "--steps", "3", *TINY).returncode == 0
+    before = (out / "results.json").read_bytes()
+    r = train_cli("--data", small_dataset, "--out", out, "--steps", "2", "--resume", *TINY)
+    assert r.returncode == 2 and "is at step 3, past the 2 steps these options train" in r.stderr, r.stderr
+    assert (out / "results.json").read_bytes() == before
+
+
 # ---- item 9: log lines past the checkpoint after a kill -9 ----------------------------------------
 
 
@@ -191,6 +201,20 @@ def test_a_run_killed_before_its_first_checkpoint_starts_again_with_a_clean_log(
     tb = EventAccumulator(str(tmp_path / "killed" / "tb"))
     tb.Reload()
     assert [e.step for e in tb.Scalars("train/loss")] == [1, 2, 3, 4, 5]
+
+
+def test_a_new_run_into_an_earlier_runs_outputs_without_latest_pt_is_refused(small_dataset, tmp_path):
+    """Probe 5: latest.pt deleted to save space, best.pt and results.json kept: a new run there (another policy, even)
+    would leave them beside its own, with nothing saying which is whose."""
+    out = tmp_path / "run"
+    r = train_cli("--data", small_dataset, "--out", out, "--steps", "2", *TINY)
+    assert r.returncode == 0, r.stderr
+    (out / "latest.pt").unlink()
+    (out / "best.pt").write_bytes(b"an earlier run's best weights")
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    r = train_cli("--data", small_dataset, "--out", out, "--steps", "2", "--policy", "dp3", *TINY)
+    assert r.returncode == 2 and "holds best.pt and results.json of an earlier run but no latest.pt" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 
 # ---- item 7: a demo without actions, a corrupt chunk, a full disk ---------------------------------

@@ -25,6 +25,7 @@ from envs.env_spec import EnvSpec
 from envs.registry import GPU_BATCHED, gpu_batched_class, suite_class
 from envs.seeding import EVAL_STREAM, episode_seed
 from envs.worker_pool import WorkerPoolEnv
+from stamp_ms.atomic_files import write_failure
 from stamp_ms.errors import StampError
 from stamp_ms.models.policy import Policy
 from stamp_ms.rollout import PolicyAgent
@@ -71,6 +72,10 @@ def make_batched_env(spec: EnvSpec, num_envs: int, sim: str = "auto", device: st
     return gpu_batched_class(spec.suite)(spec, num_envs, device=device)  # imports the simulator: only when asked for
 
 
+class VideoWriteError(StampError):
+    """A rollout video could not be written: the evaluation's numbers are still good, so callers report them first."""
+
+
 class RolloutEvaluator:
     """Evaluation episodes of one task in `num_envs` environments (worker processes, or ManiSkill's GPU
     simulation with `sim="gpu"`/`"auto"` on CUDA), kept alive between calls."""
@@ -91,15 +96,20 @@ class RolloutEvaluator:
                                 record=record, keep_actions=keep_actions, progress=progress, desc=desc)
 
     def write_videos(self, result: EvalResult, out_dir: str | os.PathLike, fps: int = 20) -> list[Path]:
-        """One MP4 per recorded episode: camera image | the policy's point cloud, framed to the episode's points."""
+        """One MP4 per recorded episode: camera image | the policy's point cloud, framed to the episode's points. A video
+        that cannot be written is a StampError (VideoWriteError) naming it; the caller keeps the numbers first."""
         paths = []
         for j, rec in sorted(result.recordings.items()):
             ep = result.episodes[j]
             low, high = cloud_bounds(rec.clouds)
             frames = [compose_frame(rgb, pts, low, high, ok, step=t, steps=self.spec.max_steps)
                       for t, (rgb, pts, ok) in enumerate(zip(rec.rgb, rec.clouds, rec.success))]
-            name = f"{self.spec.task}_episode{j:03d}_{'success' if ep.success else 'failure'}.mp4"
-            paths.append(write_video(Path(out_dir) / name, frames, fps))
+            path = Path(out_dir) / f"{self.spec.task}_episode{j:03d}_{'success' if ep.success else 'failure'}.mp4"
+            try:
+                paths.append(write_video(path, frames, fps))
+            except OSError as e:
+                raise VideoWriteError(write_failure(path, e, f"{len(paths)} of {len(result.recordings)} videos were written",
+                                                    "give another video folder")) from e
         return paths
 
     def close(self) -> None:
