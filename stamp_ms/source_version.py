@@ -31,8 +31,9 @@ def stage_commits(out: Path) -> list[str]:
     counts: dict[str, int] = {}
     for rec in sorted((out / "done").glob("*.json")):
         try:
-            commit = json.loads(rec.read_text()).get("commit", "not recorded")
+            data = json.loads(rec.read_text())
         except (OSError, ValueError):
             continue
+        commit = data.get("commit", "not recorded") if isinstance(data, dict) else "not recorded"  # a damaged record
         counts[commit] = counts.get(commit, 0) + 1
     return [f"{c} ({n} stage{'s' * (n > 1)})" for c, n in sorted(counts.items(), key=lambda kv: -kv[1])]

@@ -32,7 +32,7 @@ from stamp_ms.errors import StampError
 from stamp_ms.output_lock import exclusive_output
 from train.study_plan import STAGE_KINDS, Stage, StudyConfig, check_task_names, load_study, plan_stages
 from train.study_report import write_report
-from train.study_stages import execute, keep_finished, state_on_disk
+from train.study_stages import check_records, execute, keep_finished, state_on_disk
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,7 +83,8 @@ def main() -> int:
         raise StampError(f"--out {args.out} holds study {held!r} (its study.toml), not {cfg.name!r}: a study folder holds one "
                          "study; give another --out")
     check_task_names(cfg, args.study)
-    plan_stages(cfg, "cpu")  # every stage's options through its program's parser, before Ray starts or a file is written
+    # every stage's options through its program's parser, and its records read, before Ray starts or a file is written
+    check_records(plan_stages(cfg, "cpu"), args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     with exclusive_output(args.out / "study", "a study driver"):
         return run_study(cfg, args)

@@ -103,6 +103,17 @@ def run_key(suite: str, task: str, policy: str, seed: int) -> str:
     return f"{suite}-{task}-{policy}-seed{seed}"
 
 
+def chart_file(group: str) -> str:
+    """The file name of a group's bar chart in the report folder (its spaces become _)."""
+    return f"{group.lower().replace(' ', '_')}.png"
+
+
+# A name that becomes a file or folder name: never empty, hidden, a path or "..". A group's name may hold spaces (its
+# chart's file name has _ for them; study_report).
+SAFE_NAME = r"[A-Za-z0-9][A-Za-z0-9._-]*"
+SAFE_GROUP_NAME = r"[A-Za-z0-9][A-Za-z0-9._ -]*"
+
+
 @dataclass
 class StudyConfig:
     """What a study file says (see studies/*.toml)."""
@@ -150,6 +161,9 @@ def load_study(path: str | Path) -> StudyConfig:
         raise StampError(f"{path} is not a UTF-8 text file: give a study file (TOML)") from None
     except OSError as e:
         raise StampError(f"cannot read study file {path}: {e.strerror or e}") from None
+    for key in ("study", "collect", "train", "eval", "variants"):
+        if not isinstance(raw.get(key, {}), dict):
+            raise StampError(f"{path}: {key} must be a table written [{key}], got {raw[key]!r}")
     head = raw.get("study", {})
     if not isinstance(raw.get("groups", []), list) or not all(isinstance(g, dict) for g in raw.get("groups", [])):
         raise StampError(f"{path}: groups must be tables written [[groups]] (two brackets), one per group")
@@ -161,6 +175,12 @@ def load_study(path: str | Path) -> StudyConfig:
     for kind in ("collect", "train", "eval"):  # a sub-table applies to a suite or a policy: a typo would be ignored
         _refuse_unknown(path, f"[{kind}] sub-table", {k for k, v in raw.get(kind, {}).items() if isinstance(v, dict)},
                         set(SUITES) | set(POLICIES))
+        for sub, table in raw.get(kind, {}).items():
+            if isinstance(table, dict):
+                _refuse_tables(path, f"{kind}.{sub}", table)
+    for name, v in raw.get("variants", {}).items():
+        if isinstance(v, dict):
+            _refuse_tables(path, f"variants.{name}", v)
     try:
         groups = [Group(g["name"], g["suite"], tuple(g["tasks"])) for g in raw.get("groups", [])]
         cfg = StudyConfig(name=head.get("name", path.stem), groups=groups, policies=list(head["policies"]),
@@ -185,15 +205,42 @@ def load_study(path: str | Path) -> StudyConfig:
         raise StampError(f"{path}: [study] retries must be >= 0")
     if "episodes" not in cfg.collect:
         raise StampError(f"{path}: [collect] needs episodes (the demos per task)")
-    if len(set(cfg.tasks)) != len(cfg.tasks) or len({g.name for g in groups}) != len(groups):
-        raise StampError(f"{path}: a task or a group name is listed twice")
+    if len(set(cfg.tasks)) != len(cfg.tasks):
+        raise StampError(f"{path}: a task is listed twice (in one group or in two of the same suite)")
     if len(set(cfg.policies)) != len(cfg.policies) or len(set(cfg.seeds)) != len(cfg.seeds):
         raise StampError(f"{path}: a policy or a seed is listed twice in [study] (two runs would share one folder)")
-    unsafe = [n for n in [*cfg.policies, *cfg.variants] if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", n)]
+    unsafe = [n for n in [*cfg.policies, *cfg.variants] if not re.fullmatch(SAFE_NAME, n)]
     if unsafe:
         raise StampError(f"{path}: policy or variant names {unsafe} are not file-name-safe words (letters, digits, . _ -, "
                          "not starting with a dot): each names its runs' folder")
+    _check_group_names(path, groups)
     return cfg
+
+
+def _check_group_names(path: Path, groups: list[Group]) -> None:
+    """Each group names its bar chart in the report folder: a name that is no file-name-safe word could write it
+    elsewhere (../x) or fail only in the report at the study's end (a/b), and two groups whose charts share a file
+    name would keep one chart."""
+    unsafe = [g.name for g in groups if not re.fullmatch(SAFE_GROUP_NAME, g.name)]
+    if unsafe:
+        raise StampError(f"{path}: [[groups]] names {unsafe} are not file-name-safe (letters, digits, spaces, . _ -, not "
+                         "starting with a dot or space): each names its chart in the report")
+    charts: dict[str, str] = {}
+    for g in groups:
+        if (other := charts.get(chart_file(g.name))) is not None:
+            raise StampError(f"{path}: [[groups]] {other!r} and {g.name!r} would both be charted as report/{chart_file(g.name)} "
+                             "(a name listed twice, or two that differ only in case or in _ for a space): rename one")
+        charts[chart_file(g.name)] = g.name
+
+
+def _refuse_tables(path: Path, where: str, table: dict[str, Any]) -> None:
+    """A table's options are values: a table inside it ([variants.v1.metaworld], [train.stamp.x]) would reach the
+    program as the text of a dict."""
+    if nested := sorted(k for k, v in table.items() if isinstance(v, dict)
+                        or isinstance(v, list) and any(isinstance(x, dict) for x in v)):
+        raise StampError(f"{path}: [{where}] holds the table(s) {', '.join(f'[{where}.{k}]' for k in nested)}; its options "
+                         f"are plain values that apply to all its stages: put them in [{where}] itself"
+                         + (" (a variant's runs get [train]'s suite and policy sub-tables)" if where.startswith("variants.") else ""))
 
 
 def _check_types(path: Path, head: dict[str, Any], groups: list[dict[str, Any]]) -> None:
@@ -221,17 +268,27 @@ def _refuse_unknown(path: Path, where: str, keys: set[str], known: set[str]) -> 
         raise StampError(f"{path}: unknown {where + ' ' if where else ''}key(s) {sorted(keys - known)}; known: {', '.join(sorted(known))}")
 
 
-def options_for(section: dict[str, Any], kind: str, *keys: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def options_for(section: dict[str, Any], kind: str, *keys: str, extra: dict[str, Any] | None = None,
+                extra_name: str = "variant") -> dict[str, Any]:
     """A section's plain options, then those of its sub-tables named by `keys` (a suite, a policy), then `extra`
-    (a variant's) on top."""
+    (a variant's, from the table `extra_name`) on top."""
+    return sourced_options(section, kind, *keys, extra=extra, extra_name=extra_name)[0]
+
+
+def sourced_options(section: dict[str, Any], kind: str, *keys: str, extra: dict[str, Any] | None = None,
+                    extra_name: str = "variant") -> tuple[dict[str, Any], dict[str, str]]:
+    """options_for's options, and for each the study-file table it came from ([train], [train.stamp],
+    [variants.lean]), so that a message names the table to fix."""
     opts = {k: v for k, v in section.items() if not isinstance(v, dict)}
-    for k in keys:
-        opts.update(section.get(k, {}))
-    opts.update(extra or {})
-    bad = STAGE_KINDS[kind].reserved & set(opts)
-    if bad:
-        raise StampError(f"[{kind}] sets {sorted(bad)}, which the study sets per stage; remove them")
-    return opts
+    origin = dict.fromkeys(opts, f"[{kind}]")
+    for name, table in [*((f"[{kind}.{k}]", section.get(k, {})) for k in keys), (f"[{extra_name}]", extra or {})]:
+        opts.update(table)
+        origin.update(dict.fromkeys(table, name))
+    if reserved := STAGE_KINDS[kind].reserved & set(opts):
+        table = origin[min(reserved)]
+        raise StampError(f"{table} sets {sorted(k for k in reserved if origin[k] == table)}, which the study sets per stage; "
+                         "remove them")
+    return opts, origin
 
 
 def to_argv(opts: dict[str, Any]) -> list[str]:
@@ -245,9 +302,10 @@ def to_argv(opts: dict[str, Any]) -> list[str]:
     return argv
 
 
-def parse_argv(kind: str, argv: list[str], where: str) -> argparse.Namespace:
+def parse_argv(kind: str, argv: list[str], where: str, origin: dict[str, str] | None = None) -> argparse.Namespace:
     """Parse with the program's own parser, so a typo fails before any stage runs, with argparse's message (paths
-    are relative to the study's folder and made by earlier stages: not checked here)."""
+    are relative to the study's folder and made by earlier stages: not checked here); `origin`: the table of each
+    study-file key (sourced_options), named in the message."""
     parser = importlib.import_module(STAGE_KINDS[kind].program).build_parser()
     err = io.StringIO()
     try:
@@ -256,28 +314,37 @@ def parse_argv(kind: str, argv: list[str], where: str) -> argparse.Namespace:
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
         raise StampError(f"{where}: {STAGE_KINDS[kind].script} refuses these options: "
-                         f"{lines[-1] if lines else shlex.join(argv)}{_unknown_keys(parser, argv, kind)}") from None
+                         f"{lines[-1] if lines else shlex.join(argv)}{_unknown_keys(parser, argv, kind, origin or {})}") from None
 
 
-def _unknown_keys(parser: argparse.ArgumentParser, argv: list[str], kind: str) -> str:
+def _unknown_keys(parser: argparse.ArgumentParser, argv: list[str], kind: str, origin: dict[str, str]) -> str:
     """The study-file keys behind options the program does not know, each with the nearest key it does know."""
     known = {o for a in parser._actions for o in a.option_strings if o.startswith("--")}
     unknown = [a for a in argv if a.startswith("--") and a.split("=")[0] not in known]
     hints = []
     for opt in unknown:
         near = difflib.get_close_matches(opt, sorted(known), n=1)
-        hints.append(f"[{kind}] {opt[2:]}" + (f" (did you mean {near[0][2:]}?)" if near else ""))
+        key = opt.split("=")[0][2:]
+        hints.append(f"{origin.get(key, f'[{kind}]')} {key}" + (f" (did you mean {near[0][2:]}?)" if near else ""))
     return f". Study-file keys to fix: {', '.join(hints)}" if hints else ""
 
 
 def check_task_names(cfg: StudyConfig, path: str | Path) -> None:
-    """Every task as collect would read it, so a misspelt task is refused before Ray starts, not a collect stage in."""
+    """Every task as collect would read it, so a misspelt task is refused before Ray starts, not a collect stage in;
+    and each task once under any spelling (button-press, button-press-v3), in one group or across groups of its
+    suite: twice, it would be collected, trained and averaged twice."""
+    seen: dict[tuple[str, str], tuple[str, str]] = {}  # (suite, task's own name) -> (group, spelling)
     for group in cfg.groups:
         for task in group.tasks:
             try:
-                suite_class(group.suite).canonical_task(task)
+                name = suite_class(group.suite).canonical_task(task)
             except StampError as e:
                 raise StampError(f"{path}: [[groups]] {group.name!r}: {e}") from None
+            if (first := seen.get((group.suite, name))) is not None:
+                raise StampError(f"{path}: the {group.suite} task {name} is listed twice, as {first[1]!r} in [[groups]] "
+                                 f"{first[0]!r} and as {task!r} in [[groups]] {group.name!r}: list it once (twice, it would be "
+                                 "collected, trained and averaged twice)")
+            seen[(group.suite, name)] = (group.name, task)
 
 
 def stage_settings(kind: str, args: argparse.Namespace) -> dict[str, Any]:
@@ -292,25 +359,27 @@ def plan_stages(cfg: StudyConfig, device: str) -> list[Stage]:
     gpu = 1.0 if device == "cuda" else 0.0
     for suite, task in cfg.tasks:
         data = f"data/{suite}/{task}.h5"
-        c_argv = ["--suite", suite, "--task", task, "--out", data, *to_argv(options_for(cfg.collect, "collect", suite))]
-        c = parse_argv("collect", c_argv, f"stage collect {suite}/{task}")
+        c_opts, c_origin = sourced_options(cfg.collect, "collect", suite)
+        c_argv = ["--suite", suite, "--task", task, "--out", data, *to_argv(c_opts)]
+        c = parse_argv("collect", c_argv, f"stage collect {suite}/{task}", c_origin)
         collect = Stage(f"collect-{suite}-{task}", "collect", f"collect {suite}/{task}", tuple(c_argv), stage_settings("collect", c),
                         num_cpus=float(c.workers))
         stages.append(collect)
         for arm in cfg.policies:
             policy, variant = cfg.arm(arm)
-            t_opts = to_argv(options_for(cfg.train, "train", suite, policy, extra=variant))
-            e_opts = to_argv(options_for(cfg.eval, "eval", suite, policy))
+            t_opts, t_origin = sourced_options(cfg.train, "train", suite, policy, extra=variant, extra_name=f"variants.{arm}")
+            e_opts, e_origin = sourced_options(cfg.eval, "eval", suite, policy)
+            t_args, e_args = to_argv(t_opts), to_argv(e_opts)
             for seed in cfg.seeds:
                 run, key, label = run_dir(suite, task, arm, seed), run_key(suite, task, arm, seed), f"{suite}/{task} {arm} seed {seed}"
-                t_argv = ["--data", data, "--policy", policy, "--seed", str(seed), "--out", run, "--final-episodes", "0", *t_opts,
+                t_argv = ["--data", data, "--policy", policy, "--seed", str(seed), "--out", run, "--final-episodes", "0", *t_args,
                           *(["--device", "cuda"] if gpu else [])]
-                t = parse_argv("train", t_argv, f"stage train {label}")
+                t = parse_argv("train", t_argv, f"stage train {label}", t_origin)
                 rollout_cpus = t.rollout_envs if (t.rollout_episodes is None or t.rollout_episodes) else 1
                 train = Stage(f"train-{key}", "train", f"train {label}", tuple(t_argv), stage_settings("train", t), needs=(collect.id,),
                               num_cpus=float(rollout_cpus), num_gpus=gpu)
-                e_argv = ["--ckpt", f"{run}/latest.pt", "--seed", str(seed), "--json", f"{run}/eval.json", "--device", device, *e_opts]
-                e = parse_argv("eval", e_argv, f"stage eval {label}")
+                e_argv = ["--ckpt", f"{run}/latest.pt", "--seed", str(seed), "--json", f"{run}/eval.json", "--device", device, *e_args]
+                e = parse_argv("eval", e_argv, f"stage eval {label}", e_origin)
                 evaluate = Stage(f"eval-{key}", "eval", f"eval {label}", tuple(e_argv), stage_settings("eval", e), needs=(train.id,),
                                  num_cpus=float(min(e.num_envs, e.episodes)), num_gpus=gpu)
                 stages += [train, evaluate]

@@ -13,10 +13,13 @@ import io
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
-from train.study_plan import StudyConfig, load_study, run_dir, run_key
-from train.study_stages import read_json
+from train.study_plan import StudyConfig, chart_file, load_study, run_dir, run_key
+from train.study_rules import read_run
+from train.study_stages import BadRecord, evaluation_complete, is_number, is_whole, read_object, read_stage_record, record_field
 
 # Table I of the STAMP paper (../shared/seeds/000_de6f605976022463.txt), success rate in %, mean ± std over seeds.
 # MetaWorld by the FlowPolicy grouping (Easy 21, Medium 4, Hard 4, Very hard 5); Adroit per task; "all" = Average.
@@ -61,30 +64,61 @@ class Cell:
 
 
 def read_cells(out: Path, cfg: StudyConfig) -> list[Cell]:
-    status = read_json(out / "study_status.json").get("stages", {})
+    """Every planned run's cell. Its records are read with the rule scripts' checks (study_rules.read_run): a damaged
+    one is a StampError naming it, and an eval.json counts only when it is complete for this run's seed and checkpoint,
+    as `run` takes it (one copied from another run's folder would be a silent wrong number)."""
+    status = read_status(out)
     cells = []
     for g in cfg.groups:
         for task in g.tasks:
             for policy in cfg.policies:
                 for seed in cfg.seeds:
                     c = Cell(g.name, g.suite, task, policy, seed)
-                    run = out / run_dir(g.suite, task, policy, seed)
                     for kind in ("train", "eval"):
                         s = status.get(f"{kind}-{run_key(g.suite, task, policy, seed)}", {})
                         if s.get("status") in ("failed", "blocked", "changed") and not c.problem:
                             c.problem = f"{s['status']}: {kind} ({s.get('reason', '')}{'; log ' + s['log'] if s.get('log') else ''})"
-                    results = read_json(run / "results.json")
-                    if "paper_style" in results:
-                        ps = results["paper_style"]
-                        c.paper_style, c.best, c.evaluations = ps["success_rate"], len(ps["best"]), ps.get("evaluations", len(ps["best"]))
-                        c.episodes_per_evaluation = ps["episodes_per_evaluation"]
-                    ev = read_json(run / "eval.json")
-                    if ev.get("complete"):
-                        c.final_ema, c.final_episodes = ev["success_rate"], ev["episodes"]
-                    if not c.problem and (not results or c.final_ema is None):  # no rollouts in training: no paper-style number
-                        c.problem = "missing: " + ("not trained" if not results else "no final evaluation")
+                    run, results, ev = read_run(out, cfg, g.suite, task, policy, seed, lambda rec, _: _read_paper_style(rec, c))
+                    if ev is not None and run.successes is not None and evaluation_complete(
+                            ev, Path(run_dir(g.suite, task, policy, seed)) / "latest.pt", seed):
+                        c.final_ema, c.final_episodes = run.successes / run.episodes, run.episodes
+                    if not c.problem and (results is None or c.final_ema is None):  # no rollouts in training: no paper-style number
+                        c.problem = "missing: " + ("not trained" if results is None else "no final evaluation" if ev is None else
+                                                   "eval.json is not a complete evaluation of this run's seed and latest.pt")
                     cells.append(c)
     return cells
+
+
+def _read_paper_style(results: dict[str, Any], c: Cell) -> None:
+    """results.json's paper-style number into `c`, where training ran rollouts (without, it has none)."""
+    if "paper_style" not in results:
+        return
+    ps = record_field(results, "paper_style", lambda v: isinstance(v, dict), "an object")
+    c.paper_style = float(record_field(ps, "success_rate", lambda v: is_number(v) and 0 <= v <= 1, "a number from 0 to 1",
+                                       "paper_style"))
+    c.best = len(record_field(ps, "best", lambda v: isinstance(v, list) and v, "a list of the best evaluations", "paper_style"))
+    c.evaluations = record_field(ps, "evaluations", lambda v: is_whole(v) and v >= c.best, f"a whole number >= {c.best}",
+                                 "paper_style") if "evaluations" in ps else c.best
+    c.episodes_per_evaluation = record_field(ps, "episodes_per_evaluation", lambda v: is_whole(v) and v >= 1,
+                                             "a whole number >= 1", "paper_style")
+
+
+def read_status(out: Path) -> dict[str, dict[str, Any]]:
+    """study_status.json's stages (what the last `run` saw of each: failed, blocked, changed, with why); {} where there is
+    none. A damaged one is a StampError naming it, not a traceback: `run` writes it again."""
+    path = out / "study_status.json"
+    try:
+        status = read_object(path) or {"stages": {}}
+        stages = record_field(status, "stages", lambda v: isinstance(v, dict), "an object of stages")
+        for sid, s in stages.items():
+            record_field(stages, sid, lambda v: isinstance(v, dict), "an object", "stages")
+            for key in ("status", "reason", "log"):
+                if key in s:
+                    record_field(s, key, lambda v: isinstance(v, str), "a string", f"stages.{sid}")
+    except BadRecord as e:
+        raise StampError(f"{path} is damaged ({e}); delete it: the next train/study.py run {out / 'study.toml'} --out {out} "
+                         "writes it again") from None
+    return stages
 
 
 def seed_means(cells: list[Cell], metric: str) -> list[float] | None:
@@ -132,8 +166,8 @@ def paper_text(policy: str, key: str, n_tasks: int) -> str:
 def stage_time(out: Path) -> str:
     """What the finished stages cost: their wall time by kind, from done/<stage>.json."""
     by_kind: dict[str, list[float]] = {}
-    for rec in sorted((out / "done").glob("*.json")):
-        by_kind.setdefault(rec.name.split("-", 1)[0], []).append(read_json(rec).get("wall_s", 0.0))
+    for path in sorted((out / "done").glob("*.json")):  # a damaged record: a StampError naming it (read_stage_record)
+        by_kind.setdefault(path.name.split("-", 1)[0], []).append((read_stage_record(path) or {}).get("wall_s", 0.0))
     if not by_kind:
         return "no stage has finished"
     total = sum(map(sum, by_kind.values()))
@@ -231,7 +265,7 @@ def bar_charts(cfg: StudyConfig, cells: list[Cell], folder: Path) -> list[Path]:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
         fig.tight_layout()
-        path = folder / f"{g.name.lower().replace(' ', '_')}.png"
+        path = folder / chart_file(g.name)
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=110)
         plt.close(fig)
@@ -245,8 +279,9 @@ def write_report(out: Path, folder: Path | None = None) -> tuple[str, list[Path]
 
     cfg = load_study(out / "study.toml")
     cells = read_cells(out, cfg)
+    spent = stage_time(out)  # first: it names a damaged done/ record, which stage_commits would trip on
     commits = stage_commits(out)
-    md, rows = render(cfg, cells, stage_time(out) + (f"; code: {', '.join(commits)}" if commits else ""))
+    md, rows = render(cfg, cells, spent + (f"; code: {', '.join(commits)}" if commits else ""))
     folder = folder or out / "report"
     folder.mkdir(parents=True, exist_ok=True)
     files = [write_text_atomic(folder / "table.md", md), write_text_atomic(folder / "table.csv", rows)]

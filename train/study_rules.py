@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import json
 import math
 import statistics
 from dataclasses import dataclass, field
@@ -25,7 +24,7 @@ from stamp_ms.doc_blocks import filled_doc
 from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
 from train.study_plan import StudyConfig, load_study, plan_stages, run_dir
-from train.study_stages import read_json, record_path
+from train.study_stages import BadRecord, is_number, is_whole, read_object, read_stage_record, record_field, record_path, show
 
 
 @dataclass
@@ -52,107 +51,86 @@ Runs = dict[str, list[Run]]  # variant -> its runs
 
 
 def read_runs(out: Path, cfg: StudyConfig) -> Runs:
-    """Every planned run of the study folder `out` by variant, finished or not (an unfinished one is incomplete). A
-    results.json or eval.json that is there but unreadable, or holds what its stage never writes, is an error naming
-    it: read as missing (study_stages.read_json) or as it is, it would show a broken run as pending or count nonsense."""
+    """Every planned run of the study folder `out` by variant, finished or not (an unfinished one is incomplete)."""
     runs: Runs = {v: [] for v in cfg.policies}
     for suite, task in cfg.tasks:
         for variant in cfg.policies:
             for seed in cfg.seeds:
-                folder = out / run_dir(suite, task, variant, seed)
-                this = {"suite": suite, "policy": cfg.arm(variant)[0], "seed": seed}  # its "task" is the env's id
-                r = Run(variant, task, seed)
-                for name, stage in (("results.json", "train"), ("eval.json", "eval")):
-                    try:
-                        if (record := _record(folder / name, this)) is not None:
-                            (_read_results if stage == "train" else _read_eval)(record, r)
-                    except _BadRecord as e:
-                        advice = e.advice or (f"remove it and rerun its {stage} stage "
-                                              f"(train/study.py run {out / 'study.toml'} --out {out})")
-                        raise StampError(f"{folder / name}: {e}; {advice}") from None
-                runs[variant].append(r)
+                runs[variant].append(read_run(out, cfg, suite, task, variant, seed)[0])
     return runs
 
 
-class _BadRecord(Exception):
-    """What is wrong with a run's record; read_runs adds its path and what to do: `advice` where a rerun of its stage
-    would not help, else that rerun."""
-
-    def __init__(self, what: str, advice: str = "") -> None:
-        super().__init__(what)
-        self.advice = advice
+RunRecords = tuple[Run, dict[str, Any] | None, dict[str, Any] | None]  # the run, its results.json, its eval.json
 
 
-_MISSING = object()
+def read_run(out: Path, cfg: StudyConfig, suite: str, task: str, variant: str, seed: int,
+             read_results: Callable[[dict[str, Any], Run], None] | None = None) -> RunRecords:
+    """One planned run of the study folder `out`: the Run (`read_results` reads results.json into it, by default its
+    held-out curve; eval.json gives its successes), then results.json and eval.json as read (None: not written yet).
+    A record that is there but unreadable, holds what its stage never writes, or names another run (a suite, policy,
+    seed or checkpoint of its own: copied from elsewhere) is a StampError naming it, for the rule scripts and
+    `study.py report` alike: read as missing it would show a broken run as pending, read as it is count nonsense."""
+    rel = run_dir(suite, task, variant, seed)
+    this = {"suite": suite, "policy": cfg.arm(variant)[0], "seed": seed}  # its "task" is the env's id
+    r = Run(variant, task, seed)
+    results = _checked(out, out / rel / "results.json", "train", this, lambda rec: (read_results or _read_results)(rec, r))
+    ev = _checked(out, out / rel / "eval.json", "eval", {**this, "checkpoint": Path(rel) / "latest.pt"},
+                  lambda rec: _read_eval(rec, r))
+    return r, results, ev
+
+
+def _checked(out: Path, path: Path, stage: str, this: dict[str, Any],
+             read: Callable[[dict[str, Any]], None]) -> dict[str, Any] | None:
+    """The record `path` of the run `this`, checked by `read`; None where there is none (its stage has not run yet)."""
+    try:
+        if (record := _record(path, this)) is not None:
+            read(record)
+        return record
+    except BadRecord as e:
+        advice = e.advice or f"remove it and rerun its {stage} stage (train/study.py run {out / 'study.toml'} --out {out})"
+        raise StampError(f"{path}: {e}; {advice}") from None
 
 
 def _record(path: Path, this: dict[str, Any]) -> dict[str, Any] | None:
-    """The JSON object in `path`; None where there is no file (its stage has not run yet). One that names another run
-    (a suite, policy or seed of its own) is refused: it was copied from elsewhere."""
-    try:
-        data = json.loads(path.read_bytes())
-    except FileNotFoundError:
-        return None
-    except OSError as e:
-        raise _BadRecord(f"cannot be read ({e.strerror or e})") from None
-    except ValueError as e:  # also bytes that are not UTF-8
-        raise _BadRecord(f"is not valid JSON (cut short?): {e}") from None
-    if not isinstance(data, dict):
-        raise _BadRecord(f"holds {_show(data)}, not the JSON object its stage writes")
+    """The JSON object in `path` (None: no file), refused where it names another run (a checkpoint path compares as a
+    path: ./runs/... is the same file)."""
+    data = read_object(path)
     for key, want in this.items():
-        if key in data and data[key] != want:
-            raise _BadRecord(f"is the record of {key} {_show(data[key])}, not of this run's {_show(want)}")
+        if data is not None and key in data and not _same(data[key], want):
+            raise BadRecord(f"is the record of {key} {show(data[key], 100)}, not of this run's {show(want, 100)}")
     return data
+
+
+def _same(value: Any, want: Any) -> bool:
+    if isinstance(want, Path):
+        return isinstance(value, str) and Path(value) == want
+    return value == want
 
 
 def _read_results(results: dict[str, Any], r: Run) -> None:
     """results.json's held-out MSE curve into `r`: at least one evaluation, at increasing steps, each a finite MSE >= 0."""
-    held = _field(results, "held_out", lambda v: isinstance(v, list), "a list of held-out evaluations")
+    held = record_field(results, "held_out", lambda v: isinstance(v, list), "a list of held-out evaluations")
     if not held:  # its dataset has no held-out demos: a rerun measures nothing again
-        raise _BadRecord("held_out is [], the run measured no held-out action MSE because its dataset holds no held-out "
+        raise BadRecord("held_out is [], the run measured no held-out action MSE because its dataset holds no held-out "
                          "demos (mask/valid)", "give the study's [collect] a valid-fraction and episodes that hold one "
                          "out (round(valid-fraction × episodes) ≥ 1, e.g. 0.1 of 10; datagen/collect.py says so when it "
                          "holds none) and run the study into a new --out")
     for i, h in enumerate(held):
         where = f"held_out[{i}]"
         if not isinstance(h, dict):
-            raise _BadRecord(f"{where} is {_show(h)}, not an object with step and val_action_mse")
+            raise BadRecord(f"{where} is {show(h)}, not an object with step and val_action_mse")
         after = r.curve[-1][0] if r.curve else -1
-        step = _field(h, "step", lambda v: _whole(v) and v > after, f"a whole number above {after}", where)
-        mse = _field(h, "val_action_mse", lambda v: _number(v) and math.isfinite(v) and v >= 0, "a finite number >= 0", where)
+        step = record_field(h, "step", lambda v: is_whole(v) and v > after, f"a whole number above {after}", where)
+        mse = record_field(h, "val_action_mse", lambda v: is_number(v) and math.isfinite(v) and v >= 0, "a finite number >= 0", where)
         r.curve.append((step, float(mse)))
 
 
 def _read_eval(ev: dict[str, Any], r: Run) -> None:
     """eval.json's successes into `r` where the evaluation is complete (a partial one says "complete": false)."""
-    if _field(ev, "complete", lambda v: isinstance(v, bool), "true or false"):
-        r.episodes = _field(ev, "episodes", lambda v: _whole(v) and v >= 1, "a whole number >= 1")
-        r.successes = _field(ev, "successes", lambda v: _whole(v) and 0 <= v <= r.episodes,
-                             f"a whole number from 0 to its {r.episodes} episodes")
-
-
-def _field(obj: dict[str, Any], key: str, ok: Callable[[Any], bool], expected: str, where: str = "") -> Any:
-    """obj[key], where `ok` accepts it."""
-    name = f"{where}.{key}" if where else key
-    if (v := obj.get(key, _MISSING)) is _MISSING:
-        raise _BadRecord(f"{name} is missing ({expected} expected)")
-    if not ok(v):
-        raise _BadRecord(f"{name} is {_show(v)}, not {expected}")
-    return v
-
-
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)  # JSON's true is no number
-
-
-def _whole(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _show(v: Any) -> str:
-    """A JSON value as the file spells it, cut to a readable length."""
-    text = json.dumps(v)
-    return text if len(text) <= 40 else text[:37] + "..."
+    if record_field(ev, "complete", lambda v: isinstance(v, bool), "true or false"):
+        r.episodes = record_field(ev, "episodes", lambda v: is_whole(v) and v >= 1, "a whole number >= 1")
+        r.successes = record_field(ev, "successes", lambda v: is_whole(v) and 0 <= v <= r.episodes,
+                                   f"a whole number from 0 to its {r.episodes} episodes")
 
 
 def complete(runs: list[Run]) -> bool:
@@ -220,7 +198,7 @@ def compute_spent(out: Path, cfg: StudyConfig) -> str:
     hours: dict[str, float] = {}
     wall = 0.0
     for stage in plan_stages(cfg, "cpu"):
-        rec = read_json(record_path(stage.id, out))
+        rec = read_stage_record(record_path(stage.id, out)) or {}
         if "wall_s" in rec:
             hours[stage.kind] = hours.get(stage.kind, 0.0) + rec["wall_s"] * stage.num_cpus / 3600
             wall += rec["wall_s"]
@@ -291,7 +269,8 @@ def rule_report_main(doc: str, study: str, tables: Callable[[Runs, StudyConfig, 
     args = report_parser(doc, files).parse_args(argv)
     cfg = read_study(args.out, study)
     runs = read_runs(args.out, cfg)
-    text = tables(runs, cfg, ", ".join(stage_commits(args.out)) or "none finished") + "\n\n" + compute_spent(args.out, cfg)
+    spent = compute_spent(args.out, cfg)  # first: it names a damaged done/ record, which stage_commits would trip on
+    text = tables(runs, cfg, ", ".join(stage_commits(args.out)) or "none finished") + "\n\n" + spent
     outputs = {args.markdown: filled_doc(args.markdown, markers, text)} if args.markdown else {}
     new = {path: f.text(runs, cfg) for f in files if (path := getattr(args, f.flag.replace("-", "_"))) is not None}
     for path, png in (figures(runs, cfg, args.figures) if args.figures else {}).items():

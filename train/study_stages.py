@@ -7,6 +7,10 @@ number of times (a training resumes its latest.pt), and records the stage's sett
 stages it read). A rerun of the study skips a stage whose record names the same settings, whose inputs
 were not made again since, and whose outputs are valid, so a killed study loses at most the stages in
 flight; a stage begun or finished with other settings is "changed" and never overwritten.
+
+A record is read strictly (read_stage_record): a damaged one is an error naming it, not a stage run again
+or left out without a word. Its readers (read_object, record_field) also check a run's results.json and
+eval.json for the rule scripts and the report (train/study_rules.py:read_run).
 """
 
 from __future__ import annotations
@@ -19,10 +23,11 @@ import time
 from datetime import datetime
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.data.hdf5_format import content_fingerprint
+from stamp_ms.errors import StampError
 from stamp_ms.source_version import source_commit
 from stamp_ms.worker_lifetime import die_with_parent
 from train.study_plan import STAGE_KINDS, Stage, parse_argv, stage_settings
@@ -42,11 +47,109 @@ def log_path(stage: Stage, out: Path) -> Path:
 
 
 def read_json(path: Path) -> dict[str, Any]:
-    """A record or report of the study; empty where it is missing or corrupt."""
+    """A stage's output as the check of whether it is valid reads it: empty where it is missing, corrupt or not an object
+    (the stage then runs again). Records that a wrong reading would misreport are read by read_stage_record."""
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
+    return data if isinstance(data, dict) else {}
+
+
+class BadRecord(Exception):
+    """What is wrong with a study's JSON record (a stage's done/ or started/ record, a run's results.json or eval.json,
+    study_status.json); its reader adds the path and what to do: `advice` where the usual remedy would not help."""
+
+    def __init__(self, what: str, advice: str = "") -> None:
+        super().__init__(what)
+        self.advice = advice
+
+
+_MISSING = object()
+
+
+def read_object(path: Path) -> dict[str, Any] | None:
+    """The JSON object in `path`; None where there is no file. Anything else is a BadRecord: read as missing, a damaged
+    record would make its stage run again or its run look pending; read as it is, a traceback."""
+    try:
+        data = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise BadRecord(f"cannot be read ({e.strerror or e})") from None
+    except ValueError as e:  # also bytes that are not UTF-8
+        raise BadRecord(f"is not valid JSON (cut short?): {e}") from None
+    if not isinstance(data, dict):
+        raise BadRecord(f"holds {show(data)}, not the JSON object the study writes there")
+    return data
+
+
+def record_field(obj: dict[str, Any], key: str, ok: Callable[[Any], bool], expected: str, where: str = "") -> Any:
+    """obj[key], where `ok` accepts it (a BadRecord naming the key, as `where.key`, otherwise)."""
+    name = f"{where}.{key}" if where else key
+    if (v := obj.get(key, _MISSING)) is _MISSING:
+        raise BadRecord(f"{name} is missing ({expected} expected)")
+    if not ok(v):
+        raise BadRecord(f"{name} is {show(v)}, not {expected}")
+    return v
+
+
+def is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)  # JSON's true is no number
+
+
+def is_whole(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def show(v: Any, limit: int = 40) -> str:
+    """A JSON value as the file spells it, cut to a readable length."""
+    text = json.dumps(v, default=str)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+# The fields of a done/ or started/ record that the study reads, each where present: (key, accepts, what it must be).
+STAGE_RECORD_FIELDS: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
+    ("settings", lambda v: isinstance(v, dict), "an object"),
+    ("argv", lambda v: isinstance(v, list) and all(isinstance(a, str) for a in v), "a list of strings"),
+    ("inputs", lambda v: isinstance(v, dict) and all(t is None or isinstance(t, str) for t in v.values()),
+     "an object of stage ids and finish times"),
+    ("wall_s", lambda v: is_number(v) and 0 <= v < float("inf"), "a number of seconds"),
+    ("finished", lambda v: isinstance(v, str), "a time"),
+)
+
+
+def read_stage_record(path: Path) -> dict[str, Any] | None:
+    """A stage's done/ or started/ record (record_path); None where there is none. A damaged one (not an object, without
+    settings or argv, a field of another type) is a StampError naming it, before anything is run or copied: read as
+    it is it raised a traceback part-way, read as missing its stage ran again or was left out without a word."""
+    try:
+        rec = read_object(path)
+        if rec is not None:
+            if "settings" not in rec and "argv" not in rec:
+                raise BadRecord("it has neither settings nor argv")
+            for key, ok, expected in STAGE_RECORD_FIELDS:
+                if key in rec:
+                    record_field(rec, key, ok, expected)
+    except BadRecord as e:
+        readers = path.parent.name == "done" and not path.name.startswith("eval-")  # an evaluation's outputs have none
+        raise StampError(f"{path} is damaged ({e}); delete it and its stage runs again"
+                         + ("; delete the done/ records of the stages that read its outputs too, or they count as changed"
+                            if readers else "")) from None
+    return rec
+
+
+def check_records(stages: list[Stage], out: Path) -> None:
+    """Read every stage's done/ and started/ record, so that a damaged one is named before the study starts (Ray, the
+    first stage), not once it runs."""
+    for stage in stages:
+        for which in ("done", "started"):
+            read_stage_record(record_path(stage.id, out, which))
+
+
+def finish_time(stage_id: str, out: Path) -> str | None:
+    """When the stage finished (its done/ record), as the records of the stages that read its outputs keep it."""
+    return (read_stage_record(record_path(stage_id, out)) or {}).get("finished")
 
 
 def recorded_settings(stage: Stage, rec: dict[str, Any]) -> dict[str, Any]:
@@ -102,39 +205,45 @@ def small_outputs(stage: Stage) -> list[str]:
 def keep_finished(stages: list[Stage], out: Path, to: Path) -> list[Stage]:
     """Copy the study file, and each done stage's record and small outputs, from `out` into `to`: a study folder
     without checkpoints, logs or datasets that a later `run` continues (copy it to a new --out) instead of starting
-    again. The run collects each dataset again; one with the kept fingerprint counts as the same input."""
+    again. The run collects each dataset again; one with the kept fingerprint counts as the same input. Every stage is
+    checked, and every record read, before the first file is copied: a damaged one leaves `to` as it was."""
     import shutil
 
-    kept = []
+    done = [s for s in stages if state_on_disk(s, out)[0] == "done"]
+    records = {}
+    for stage in done:
+        rec = read_stage_record(record_path(stage.id, out))
+        if stage.kind == "collect" and (out / argv_value(stage, "--out")).is_file():  # the data's own, also for old records
+            rec["fingerprint"] = content_fingerprint(out / argv_value(stage, "--out"))
+        for rel in small_outputs(stage):
+            if not (out / rel).is_file():
+                raise StampError(f"{out / rel} is missing, though {record_path(stage.id, out)} says its stage finished; "
+                                 "nothing was copied: delete that record (its stage runs again) and keep again")
+        records[stage.id] = rec
     to.mkdir(parents=True, exist_ok=True)
     shutil.copy2(out / "study.toml", to / "study.toml")
-    for stage in stages:
-        if state_on_disk(stage, out)[0] != "done":
-            continue
+    for stage in done:
         for rel in small_outputs(stage):
             (to / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(out / rel, to / rel)
-        rec = read_json(record_path(stage.id, out))
-        if stage.kind == "collect" and (out / argv_value(stage, "--out")).is_file():  # the data's own, also for old records
-            rec["fingerprint"] = content_fingerprint(out / argv_value(stage, "--out"))
-        write_json_atomic(record_path(stage.id, to), rec)
-        kept.append(stage)
-    return kept
+        write_json_atomic(record_path(stage.id, to), records[stage.id])
+    return done
 
 
 def state_on_disk(stage: Stage, out: Path) -> tuple[str, str]:
-    """(done | changed | todo, why): done is skipped, changed refused (its outputs are kept), todo run."""
+    """(done | changed | todo, why): done is skipped, changed refused (its outputs are kept), todo run. A damaged record
+    of the stage or of an input is a StampError (read_stage_record)."""
     settings = stage.settings
-    rec = read_json(record_path(stage.id, out))
-    if not rec:
-        started = read_json(record_path(stage.id, out, "started"))
-        if started and recorded_settings(stage, started) != settings:
+    rec = read_stage_record(record_path(stage.id, out))
+    if rec is None:
+        started = read_stage_record(record_path(stage.id, out, "started"))
+        if started is not None and recorded_settings(stage, started) != settings:
             return "changed", f"begun with other settings (started/{stage.id}.json), not finished"
         return "todo", ""
     if recorded_settings(stage, rec) != settings:
         return "changed", f"done before with other settings (done/{stage.id}.json)"
     for need, finished in rec.get("inputs", {}).items():
-        if read_json(record_path(need, out)).get("finished") != finished:
+        if finish_time(need, out) != finished:
             return "changed", f"its input ({need}) was made again after it ran"
     return ("done", "") if outputs_valid(stage, out) else ("todo", "")
 
@@ -153,11 +262,11 @@ def finished_record(stage: Stage, out: Path, wall: float, attempts: int) -> dict
     before (a kept study continued elsewhere) keeps that record's finish time, so the stages trained on it stay done."""
     now = datetime.now().isoformat(timespec="microseconds")
     rec = {"settings": stage.settings, "argv": list(stage.argv), "command": stage.shell,
-           "inputs": {need: read_json(record_path(need, out)).get("finished") for need in stage.needs},
+           "inputs": {need: finish_time(need, out) for need in stage.needs},
            "wall_s": round(wall, 1), "attempts": attempts, "commit": source_commit(), "finished": now}
     if stage.kind == "collect":
         rec["fingerprint"] = content_fingerprint(out / argv_value(stage, "--out"))
-        before = read_json(record_path(stage.id, out))
+        before = read_stage_record(record_path(stage.id, out)) or {}
         if before.get("fingerprint") == rec["fingerprint"] and before.get("finished"):
             rec.update(finished=before["finished"], made_again=now)
         elif before.get("fingerprint"):

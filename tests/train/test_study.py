@@ -18,9 +18,9 @@ import pytest
 from stamp_ms.atomic_files import write_json_atomic
 from stamp_ms.errors import StampError
 from tests.conftest import REPO
-from train.study_plan import load_study, plan_stages
+from train.study_plan import load_study, plan_stages, run_dir
 from train.study_report import Cell, render, write_report
-from train.study_stages import execute, read_json, record_path, state_on_disk
+from train.study_stages import execute, keep_finished, read_json, record_path, state_on_disk
 
 SMOKE = Path(REPO) / "studies" / "cpu-smoke.toml"
 
@@ -147,7 +147,7 @@ def fake_finished_training(out: Path, stage, collect_finished: str = "t0") -> No
     run.mkdir(parents=True)
     (run / "latest.pt").write_bytes(b"")
     write_json_atomic(run / "results.json", {"policy": "stamp", "seed": 0})
-    write_json_atomic(record_path(stage.needs[0], out), {"finished": collect_finished})
+    write_json_atomic(record_path(stage.needs[0], out), {"settings": {}, "finished": collect_finished})
     write_json_atomic(record_path(stage.id, out), {"settings": stage.settings, "inputs": {stage.needs[0]: collect_finished}})
 
 
@@ -194,7 +194,7 @@ def test_done_means_same_settings_same_inputs_and_valid_outputs(tmp_path):
     write_json_atomic(record_path(train(SMOKE).id, tmp_path), older)
     assert state_on_disk(train(SMOKE), tmp_path)[0] == "changed"
     write_json_atomic(record_path(train(SMOKE).id, tmp_path), rec)
-    write_json_atomic(record_path(train(SMOKE).needs[0], tmp_path), {"finished": "t1"})  # its data collected again since
+    write_json_atomic(record_path(train(SMOKE).needs[0], tmp_path), {"settings": {}, "finished": "t1"})  # its data collected again since
     assert state_on_disk(train(SMOKE), tmp_path)[0] == "changed"
     record_path(train(SMOKE).id, tmp_path).unlink()  # killed mid-training, then the file was edited: never resumed into it
     write_json_atomic(record_path(train(SMOKE).id, tmp_path, "started"), {"settings": train(SMOKE).settings})
@@ -217,6 +217,157 @@ def test_an_evaluation_is_done_only_with_its_own_seed_and_checkpoint(tmp_path):
                           ({**good, "seed": good["seed"] + 1}, "todo"), ({**good, "complete": "yes"}, "todo")):
         write_json_atomic(report, record)
         assert state_on_disk(ev, tmp_path)[0] == state_on_disk(train, tmp_path)[0] == state, record
+
+
+def test_a_damaged_done_or_started_record_is_named_not_a_traceback(tmp_path):
+    """Issue P5 of the fifth probe: a record that is not an object, lacks settings and argv, or holds inputs of another
+    type raised KeyError or AttributeError in `run` and `keep` (or was taken as missing); each is named, with the fix."""
+    stages = plan_stages(load_study(SMOKE), "cpu")
+    train = next(s for s in stages if s.id.startswith("train-") and "stamp" in s.id)
+    fake_finished_training(tmp_path, train)
+    assert state_on_disk(train, tmp_path)[0] == "done"
+    good = read_json(record_path(train.id, tmp_path))
+    for which, record, why in (("done", [], r"holds \[\], not the JSON object"), ("done", {"wall_s": "slow"}, "it has neither settings nor argv"),
+                               ("done", {**good, "inputs": [1]}, r"inputs is \[1\], not an object of stage ids and finish times"),
+                               ("done", {**good, "settings": []}, r"settings is \[\], not an object"),
+                               ("done", {**good, "argv": "--steps 3"}, 'argv is "--steps 3", not a list of strings'),
+                               ("done", b'{"settings": {', r"is not valid JSON \(cut short\?\)"),
+                               ("started", {"command": "python train/run.py"}, "it has neither settings nor argv")):
+        path = record_path(train.id, tmp_path, which)
+        if which == "started":  # read only while the stage has no done/ record
+            record_path(train.id, tmp_path).unlink()
+            path.parent.mkdir(exist_ok=True)
+        path.write_bytes(record if isinstance(record, bytes) else json.dumps(record).encode())
+        with pytest.raises(StampError, match=why) as e:
+            state_on_disk(train, tmp_path)
+        assert str(e.value).startswith(f"{path} is damaged (") and "; delete it and its stage runs again" in str(e.value)
+        assert ("the stages that read its outputs too" in str(e.value)) == (which == "done")  # its evaluation read them
+        write_json_atomic(record_path(train.id, tmp_path), good)
+
+
+def test_run_names_a_damaged_record_before_ray_starts(tmp_path):
+    out = tmp_path / "out"
+    stage = plan_stages(load_study(SMOKE), "cpu")[-1]
+    record_path(stage.id, out).parent.mkdir(parents=True)
+    record_path(stage.id, out).write_text("[]")
+    r = study_cli("run", SMOKE, "--out", out)
+    assert r.returncode == 2 and r.stderr == f"error: {record_path(stage.id, out)} is damaged (holds [], not the JSON object " \
+        "the study writes there); delete it and its stage runs again\n", r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["done"]  # no study.toml, study_status.json or logs: nothing started
+
+
+def test_keep_checks_every_stage_before_it_copies_a_file(tmp_path):
+    """Issue P5: a damaged record of a later stage left a half-copied --to (339 files in the probe), and a [] record was
+    left out without a word; now nothing is copied and the record is named."""
+    out, to = tmp_path / "out", tmp_path / "kept"
+    stages = plan_stages(load_study(SMOKE), "cpu")
+    train = next(s for s in stages if s.id.startswith("train-") and "stamp" in s.id)
+    fake_finished_training(out, train)
+    (out / "study.toml").write_text(SMOKE.read_text())
+    metrics = out / train.argv[train.argv.index("--out") + 1] / "metrics.jsonl"
+    metrics.write_text("{}\n")
+    assert [s.id for s in keep_finished(stages, out, tmp_path / "first")] == [train.id]  # what the damage below would stop
+    last = record_path(stages[-1].id, out)  # eval of the last run: checked after the train stage above is copied
+    last.parent.mkdir(exist_ok=True)
+    for record, why in (([], r"holds \[\]"), ({"wall_s": "slow"}, "neither settings nor argv"),
+                        ({"settings": stages[-1].settings, "inputs": [1]}, r"inputs is \[1\]")):
+        last.write_text(json.dumps(record))
+        with pytest.raises(StampError, match=why):
+            keep_finished(stages, out, to)
+        assert not to.exists()
+    r = study_cli("keep", out, "--to", to)
+    assert r.returncode == 2 and f"error: {last} is damaged (inputs is [1]" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not to.exists()
+    last.unlink()
+    metrics.unlink()  # a done stage without its small outputs: named, nothing copied (FileNotFoundError part-way before)
+    with pytest.raises(StampError, match=f"{metrics} is missing, though .* says its stage finished; nothing was copied"):
+        keep_finished(stages, out, to)
+    assert not to.exists()
+
+
+def finished_records(out: Path) -> list[Path]:
+    """The smoke study with seeds 0 and 1, every run with the records its stages write (synthetic numbers: STAMP 1 of 2
+    successes at seed 0, 2 of 2 at seed 1): what `report` reads. The run folders, STAMP's first."""
+    out.mkdir()
+    (out / "study.toml").write_text(SMOKE.read_text().replace("seeds = [0]", "seeds = [0, 1]"))
+    cfg = load_study(out / "study.toml")
+    runs = []
+    for stage in plan_stages(cfg, "cpu"):
+        write_json_atomic(record_path(stage.id, out), {"settings": stage.settings, "wall_s": 60.0})
+    for policy in cfg.policies:
+        for seed in cfg.seeds:
+            rel = run_dir("metaworld", "button-press", policy, seed)
+            runs.append(out / rel)
+            who = {"policy": policy, "seed": seed, "suite": "metaworld"}
+            write_json_atomic(out / rel / "results.json", {**who, "held_out": [{"step": 12, "epoch": 1, "val_action_mse": 0.5}],
+                              "paper_style": {"success_rate": 0.5, "best": [{"step": 12, "epoch": 1, "success_rate": 0.5}],
+                                              "evaluations": 1, "episodes_per_evaluation": 2}})
+            write_json_atomic(out / rel / "eval.json", {**who, "complete": True, "checkpoint": f"{rel}/latest.pt", "episodes": 2,
+                                                        "successes": 1 + seed, "success_rate": (1 + seed) / 2})
+    return runs
+
+
+STAMP_ROW = "| MetaWorld Easy | button-press | stamp | 2 of 2 | 50.0 ± 0.0 | 75.0 ± 35.4 |"
+
+
+@pytest.mark.parametrize("damage, why", [
+    (("eval", []), r"eval.json: holds \[\], not the JSON object"),  # AttributeError before
+    (("eval", {"complete": True}), r"eval.json: episodes is missing"),  # KeyError before
+    (("eval", {"complete": True, "episodes": 2, "successes": "high"}), r'eval.json: successes is "high", not a whole number'),
+    (("results", None), "results.json: holds null"),  # TypeError before
+    (("results", {"paper_style": {}}), r"results.json: paper_style.success_rate is missing"),  # KeyError before
+    (("results", {"paper_style": {"success_rate": float("nan")}}), r"paper_style.success_rate is NaN, not a number from 0 to 1"),
+    (("copy", None), "eval.json: is the record of seed 0, not of this run's 1"),  # 50.0 ± 0.0, "2 of 2" before
+])
+def test_report_reads_a_runs_records_with_the_rule_scripts_checks(tmp_path, damage, why):
+    """Issue P4 of the fifth probe: the report indexed whatever JSON a record held (tracebacks), and counted an eval.json
+    copied from another seed's folder; now each damaged record is a one-line error naming it and the fix, and no
+    report is written."""
+    out = tmp_path / "out"
+    stamp0, stamp1 = finished_records(out)[:2]
+    assert STAMP_ROW in write_report(out)[0]
+    what, content = damage
+    if what == "copy":
+        shutil.copy(stamp0 / "eval.json", stamp1 / "eval.json")
+    else:
+        (stamp1 / f"{what}.json").write_text(json.dumps(content))
+    shutil.rmtree(out / "report")
+    with pytest.raises(StampError, match=why) as e:
+        write_report(out)
+    stage = "train" if what == "results" else "eval"
+    assert str(e.value).startswith(str(stamp1)) and str(e.value).endswith(
+        f"remove it and rerun its {stage} stage (train/study.py run {out / 'study.toml'} --out {out})")
+    assert not (out / "report").exists()
+
+
+def test_report_names_a_damaged_status_or_done_record_and_counts_only_this_runs_evaluation(tmp_path):
+    """Issue P4: study_status.json or a done/ record that is not an object, or a wall_s that is not a number, raised a
+    traceback; an eval.json counts only when complete for this run's seed and checkpoint (as `run` takes it)."""
+    out = tmp_path / "out"
+    stamp1 = finished_records(out)[1]
+    status, done = out / "study_status.json", record_path("eval-metaworld-button-press-stamp-seed1", out)
+    for path, record, why in ((status, [1], r"holds \[1\]"), (status, {"stages": {"x": []}}, r"stages.x is \[\], not an object"),
+                              (status, {"stages": {"x": {"status": 5}}}, "stages.x.status is 5, not a string"),
+                              (done, [], r"holds \[\]"), (done, {"settings": {}, "wall_s": "slow"}, 'wall_s is "slow", not a number')):
+        path.write_text(json.dumps(record))
+        with pytest.raises(StampError, match=why) as e:
+            write_report(out)
+        advice = (f"delete it: the next train/study.py run {out / 'study.toml'} --out {out} writes it again" if path == status
+                  else "delete it and its stage runs again")
+        assert str(e.value).startswith(f"{path} is damaged (") and str(e.value).endswith(advice), str(e.value)
+        path.unlink()
+    r = study_cli("report", out)  # with the damaged records deleted, the report is written again
+    assert r.returncode == 0 and STAMP_ROW in r.stdout, r.stderr
+    ev = json.loads((stamp1 / "eval.json").read_text())
+    del ev["checkpoint"]  # complete, but not saying of which checkpoint: not counted (the eval stage runs again)
+    (stamp1 / "eval.json").write_text(json.dumps(ev))
+    md = write_report(out)[0]
+    assert "| MetaWorld Easy | button-press | stamp | 1 of 2 | seed 1 missing: eval.json is not a complete evaluation of this " \
+           "run's seed and latest.pt |" in md
+    (stamp1 / "eval.json").write_text("[]")
+    r = study_cli("report", out)
+    assert r.returncode == 2 and r.stderr.startswith(f"error: {stamp1 / 'eval.json'}: holds [], not the JSON object"), r.stderr
+    assert "Traceback" not in r.stderr
 
 
 def test_table_i_averages_tasks_per_seed_and_never_over_holes(tmp_path):

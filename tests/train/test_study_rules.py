@@ -20,11 +20,26 @@ def test_compute_spent_sums_each_stage_kinds_cpu_hours(tmp_path):
     assert compute_spent(tmp_path, cfg) == "Compute: no stage finished yet."
     collect, train, _ = plan_stages(cfg, "cpu")
     assert (collect.num_cpus, train.num_cpus) == (2.0, 1.0)
-    write_json_atomic(record_path(collect.id, tmp_path), {"wall_s": 1800.0})
-    write_json_atomic(record_path(train.id, tmp_path), {"wall_s": 3600.0})
+    write_json_atomic(record_path(collect.id, tmp_path), {"settings": {}, "wall_s": 1800.0})
+    write_json_atomic(record_path(train.id, tmp_path), {"settings": {}, "wall_s": 3600.0})
     text = compute_spent(tmp_path, cfg)
     assert text.startswith("Compute: 2.0 CPU hours over the finished stages (collect 1.0, train 1.0)"), text
     assert text.endswith("wall times add up to 1.5 h.")
+
+
+@pytest.mark.parametrize("record, why", [
+    ([], r"holds \[\], not the JSON object"),  # AttributeError before
+    ({"settings": {}, "wall_s": "slow"}, 'wall_s is "slow", not a number of seconds'),  # TypeError before
+    ({"wall_s": 3600.0}, "it has neither settings nor argv"),
+])
+def test_compute_spent_names_a_damaged_done_record(tmp_path, record, why):
+    cfg = StudyConfig(name="c", groups=[Group("g", "metaworld", ("reach",))], policies=["dp3"], seeds=[0])
+    train = plan_stages(cfg, "cpu")[1]
+    write_json_atomic(record_path(train.id, tmp_path), record)
+    with pytest.raises(StampError, match=why) as e:
+        compute_spent(tmp_path, cfg)
+    assert str(e.value).startswith(f"{record_path(train.id, tmp_path)} is damaged (")
+    assert "delete it and its stage runs again; delete the done/ records of the stages that read its outputs too" in str(e.value)
 
 
 def test_a_file_from_a_rule_never_replaces_one_that_exists(tmp_path):
@@ -53,7 +68,8 @@ def _cfg() -> StudyConfig:
 
 GOOD_RESULTS = {"policy": "dp3", "seed": 0, "held_out": [{"step": 58, "epoch": 2, "val_action_mse": 0.5},
                                                          {"step": 290, "epoch": 10, "val_action_mse": 0.14}]}
-GOOD_EVAL = {"complete": True, "successes": 7, "episodes": 20, "seed": 0, "policy": "dp3"}
+GOOD_EVAL = {"complete": True, "successes": 7, "episodes": 20, "seed": 0, "policy": "dp3",
+             "checkpoint": "runs/metaworld/reach/dp3/seed0/latest.pt"}
 
 
 def _study(tmp_path: Path, results: object = GOOD_RESULTS, ev: object = GOOD_EVAL) -> Path:
@@ -76,6 +92,8 @@ def test_a_run_is_read_and_missing_records_are_pending(tmp_path):
     assert read_runs(tmp_path, _cfg())["dp3"][0].curve == []
     _study(tmp_path, ev={**GOOD_EVAL, "complete": False, "error": "a worker died"})  # a partial evaluation
     assert read_runs(tmp_path, _cfg())["dp3"][0].successes is None
+    _study(tmp_path, ev={**GOOD_EVAL, "checkpoint": "./runs/metaworld/reach/dp3/seed0/latest.pt"})  # the same file
+    assert read_runs(tmp_path, _cfg())["dp3"][0].successes == 7
 
 
 def _held_out(**entry) -> dict:
@@ -83,7 +101,7 @@ def _held_out(**entry) -> dict:
 
 
 @pytest.mark.parametrize("results, why", [
-    ([], r"holds \[\], not the JSON object its stage writes"),  # AttributeError before
+    ([], r"holds \[\], not the JSON object the study writes there"),  # AttributeError before
     (b'{"held_out": [{"step": 58, "val_act', "is not valid JSON"),  # cut short: "pending" before
     (b"\xff\xfe{}", "is not valid JSON"),
     ({"policy": "dp3"}, r"held_out is missing \(a list of held-out evaluations expected\)"),
@@ -127,6 +145,10 @@ def test_a_run_without_held_out_demos_says_to_hold_some_out_not_to_rerun(tmp_pat
     ({"successes": 5, "episodes": 20}, "complete is missing"),
     (b'{"complete": true, "succ', "is not valid JSON"),  # cut short: "pending" before
     ([GOOD_EVAL], "holds \\[{"),
+    ({**GOOD_EVAL, "seed": 1}, "is the record of seed 1, not of this run's 0"),  # copied from another seed's folder
+    ({**GOOD_EVAL, "checkpoint": "runs/metaworld/reach/other/seed0/latest.pt"},  # from another variant's: counted before
+     r'is the record of checkpoint "runs/metaworld/reach/other/seed0/latest.pt", not of this run\'s '
+     r'"runs/metaworld/reach/dp3/seed0/latest.pt"'),
 ])
 def test_a_broken_eval_json_is_an_error_naming_it(tmp_path, ev, why):
     run = _study(tmp_path, ev=ev)
