@@ -103,6 +103,22 @@ def dp3_episodes(arrays: dict[str, np.ndarray], ends: np.ndarray, source: str) -
 # ---- the command --------------------------------------------------------------
 
 
+DP3, MANISKILL_IN, LEROBOT = "--from dp3-zarr", "--from maniskill", "--to lerobot"  # --to maniskill takes none of them
+IMPORTS = (DP3, MANISKILL_IN)
+OBSERVED = "how the stored states are observed"
+# option (dest) -> the directions it applies to, and what it sets there. Given with another direction it is refused,
+# not silently ignored; their parser defaults are None so that given can be told from not given (the real ones are
+# set after the check, from the parser's `withheld_defaults`).
+APPLIES: dict[str, tuple[tuple[str, ...], str]] = {
+    "suite": ((DP3,), "the suite DP3's demos come from, which its zarr files do not record"),
+    "task": (IMPORTS, "the task of an import; an export keeps the dataset's own"),
+    "valid_fraction": (IMPORTS, "the split an import draws; an export keeps the dataset's own masks"),
+    "fps": ((LEROBOT,), "the frame rate the LeRobot dataset records"),
+    **{k: ((MANISKILL_IN,), OBSERVED) for k in ("replay_envs", "device", "obs_preset", "camera", "width", "height",
+                                                "num_points", "crop_low", "crop_high", "rgb", "images", "remove_outliers")},
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen/convert.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=DefaultsHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
@@ -113,13 +129,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=output_path, required=True,
                    help="output .h5 (must not exist); --to maniskill: OUT.h5 and OUT.json are written (neither may exist); "
                         "--to lerobot: the dataset folder (must not exist)")
-    p.add_argument("--suite", default="metaworld", help="dp3-zarr: suite the demos come from (for evaluation)")
-    p.add_argument("--task", help="task name (dp3-zarr: default from the input's file name; maniskill: default the .json's env_id)")
+    p.add_argument("--suite", default="metaworld", help="--from dp3-zarr: suite the demos come from (for evaluation)")
+    p.add_argument("--task", help="--from: task name (dp3-zarr: default from the input's file name; maniskill: default the "
+                                  ".json's env_id)")
     p.add_argument("--fps", type=positive_int, help="--to lerobot: frames per second (default: the suite's control rate)")
-    p.add_argument("--valid-fraction", type=fraction, default=0.1, help="share of demos listed in mask/valid")
+    p.add_argument("--valid-fraction", type=fraction, default=0.1, help="--from: share of demos listed in mask/valid")
     add_replay_arguments(p.add_argument_group("replay of stored states (--from maniskill)"))
     add_observation_arguments(p.add_argument_group("observation (--from maniskill; defaults as datagen/collect.py --suite maniskill)"))
+    withheld = {}
+    for a in p._actions:
+        if a.dest in APPLIES and a.default not in (None, False):
+            withheld[a.dest] = a.default
+            a.help = f"{a.help} (default {a.default})"
+            a.default = None
+    p.set_defaults(withheld_defaults=withheld)
     return p
+
+
+def direction(args: argparse.Namespace) -> str:
+    """The way chosen, as it is written on the command line ("--to lerobot")."""
+    return f"--from {args.fmt}" if args.fmt else f"--to {args.to}"
+
+
+def refuse_options_of_other_directions(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """An option given with a direction it does not apply to is an error naming both (it would do nothing); then the
+    withheld defaults are filled in."""
+    way = direction(args)
+    for dest, (ways, what) in APPLIES.items():
+        if getattr(args, dest) not in (None, False) and way not in ways:
+            parser.error(f"--{dest.replace('_', '-')} does not apply to {way}: it sets {what} ({' and '.join(ways)} only)")
+    for dest, value in args.withheld_defaults.items():
+        if getattr(args, dest) is None:
+            setattr(args, dest, value)
 
 
 def import_dp3_zarr(args: argparse.Namespace) -> int:
@@ -143,7 +184,9 @@ def import_dp3_zarr(args: argparse.Namespace) -> int:
 
 
 def main() -> int:
-    args = build_parser().parse_args()
+    parser = build_parser()
+    args = parser.parse_args()
+    refuse_options_of_other_directions(parser, args)
     if args.fmt != "dp3-zarr" and args.input.is_dir():  # h5py's error for a folder is many lines of its internals
         raise StampError(f"{args.input} is a folder; {'--to ' + args.to if args.to else '--from maniskill'} reads a file "
                          f"({'a stamp-ms .h5 dataset' if args.to else 'a ManiSkill trajectory .h5 with its .json beside it'})")

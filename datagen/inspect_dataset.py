@@ -7,12 +7,14 @@
 """
 
 import argparse
+import dataclasses
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from stamp_ms.cli import DefaultsHelpFormatter, input_file, non_negative_int, output_file, positive_int, run_main
+from stamp_ms.cli import DefaultsHelpFormatter, OutputPath, input_file, non_negative_int, positive_int, run_main
 from stamp_ms.data.hdf5_format import (
     data_attrs,
     demo_at,
@@ -30,10 +32,38 @@ from stamp_ms.data.hdf5_format import (
 RENDER_DEFAULTS = {"demo": 0, "frames": 4}  # the parser's are None, so that main can tell them given without --render
 
 
+class FigureFile(OutputPath):
+    """--render's file: OutputPath's checks, and a suffix matplotlib can write, refused while parsing rather than by a
+    traceback after the summary. A name without one gets .png (matplotlib's own choice), so what is printed is what
+    was written."""
+
+    role = "figure"
+
+    def __init__(self) -> None:
+        super().__init__("file")
+
+    def __call__(self, text: str) -> Path:
+        from matplotlib.backend_bases import FigureCanvasBase  # only when --render is given
+
+        p = Path(text)
+        formats = FigureCanvasBase.get_supported_filetypes()
+        if text and not p.suffix and not p.is_dir():
+            text = str(p.with_name(p.name + ".png"))
+        elif p.suffix and p.suffix[1:].lower() not in formats:
+            raise argparse.ArgumentTypeError(f"matplotlib cannot write {p.suffix} files ({text}); give a .png name, or one "
+                                             f"with another suffix it writes: {', '.join(sorted(formats))}")
+        return super().__call__(text)
+
+    def bad_values(self, tmp: Path) -> list[str]:
+        return super().bad_values(tmp) + [str(tmp / "clouds.h5")]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, prog="datagen/inspect_dataset.py", description=__doc__.split("\n\n")[0])
     p.add_argument("file", type=input_file, help="a stamp-ms .h5 dataset")
-    p.add_argument("--render", type=output_file, metavar="OUT.png", help="draw point-cloud frames of --demo into a PNG")
+    p.add_argument("--render", type=FigureFile(), metavar="OUT.png",
+                   help="draw point-cloud frames of --demo into a PNG (or another format matplotlib writes: .pdf, .svg, ...; "
+                        ".png is added to a name without a suffix)")
     p.add_argument("--demo", type=non_negative_int, help=f"demo index for --render (default {RENDER_DEFAULTS['demo']})")
     p.add_argument("--frames", type=positive_int,
                    help=f"frames to draw with --render, evenly spaced (default {RENDER_DEFAULTS['frames']})")
@@ -43,7 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--by-states", action="store_true",
                    help="with --replay: set each stored state and render it instead of stepping (ManiSkill demos whose "
                         "action replay drifts at contacts, as ManiSkill's replay_trajectory --use-env-states)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--json", action="store_true",
+                   help="print the summary as one JSON object, with --render's file and --replay's result in it; the "
+                        "lines that say them go to stderr, so stdout stays JSON")
     return p
 
 
@@ -118,7 +150,6 @@ def render(path: Path, demo: int, n_frames: int, out: Path) -> None:
         task = data_attrs(f).get("task", "")
     out.parent.mkdir(parents=True, exist_ok=True)
     plot_clouds(clouds, [f"t = {t}" for t in ts], out, colors=colors, suptitle=f"{task} {name} ({len(clouds[0])} points)")
-    print(f"wrote {out}")
 
 
 def main() -> int:
@@ -136,12 +167,14 @@ def main() -> int:
         if getattr(args, k) is None:
             setattr(args, k, v)
     s = summarize(args.file)
-    if args.json:
-        print(json.dumps(s, indent=2))
-    else:
+    say = sys.stderr if args.json else sys.stdout  # with --json, stdout holds the JSON object alone
+    if not args.json:
         print_summary(s)
+    code = 0
     if args.render:
         render(args.file, args.demo, args.frames, args.render)
+        s["render"] = str(args.render)
+        print(f"wrote {args.render}", file=say)
     if args.replay is not None:
         from datagen.replay import CLOUD_TOLERANCE_M, replay_demo
 
@@ -149,13 +182,16 @@ def main() -> int:
         how = "stored states rendered again" if r.by_states else (f"success stored {r.success_stored} / replayed {r.success_replayed}, "
                                                                   f"max state drift {r.max_state_drift:.3g}, final {r.final_state_drift:.3g}")
         print(f"replay {r.demo}: {r.steps} steps, {how}, clouds identical in {r.identical_clouds}/{r.steps} frames, "
-              f"max cloud drift {r.max_cloud_drift:.3g} m (tolerance {CLOUD_TOLERANCE_M} m)  [{'OK' if r.ok() else 'MISMATCH'}]")
+              f"max cloud drift {r.max_cloud_drift:.3g} m (tolerance {CLOUD_TOLERANCE_M} m)  [{'OK' if r.ok() else 'MISMATCH'}]", file=say)
         if not r.ok() and not r.by_states and r.max_state_drift >= 1e-6 and s["suite"] == "maniskill":
             print("  ManiSkill's CPU physics started from a stored state can drift at contacts (its solver history is not in the "
-                  "state). Check the clouds against the states with --by-states, as ManiSkill's own replay uses --use-env-states.")
-        return 0 if r.ok() else 1
-    return 0
-
+                  "state). Check the clouds against the states with --by-states, as ManiSkill's own replay uses --use-env-states.", file=say)
+        s["replay"] = {k: v.item() if isinstance(v, np.generic) else v for k, v in dataclasses.asdict(r).items()}
+        s["replay"].update(ok=r.ok(), cloud_tolerance_m=CLOUD_TOLERANCE_M)
+        code = 0 if r.ok() else 1
+    if args.json:
+        print(json.dumps(s, indent=2))
+    return code
 
 if __name__ == "__main__":
     run_main(main)

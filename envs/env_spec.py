@@ -60,6 +60,12 @@ class EnvSpec:
     def from_config(cls, config: dict[str, Any], source: str = "the checkpoint") -> "EnvSpec":
         """From the collection config a dataset (and so every checkpoint trained on it) stores; refused with what to do
         when it does not say how the environment was built, or names a suite this install cannot run."""
+        converted = config.get("source") or {}
+        if isinstance(converted, dict) and converted.get("format") == "dp3-zarr":  # not a missing key to puzzle over
+            raise StampError(f"{source}: its demos were converted from a DP3 zarr store ({converted.get('path', '?')}), which "
+                             "stores no camera, crop or step limit, so no environment can make their point clouds again and "
+                             "a policy trained on them cannot be rolled out; collect the task with datagen/collect.py for "
+                             "rollouts")
         try:
             spec = EnvSpec.from_dict(config)
         except (KeyError, TypeError, ValueError) as e:

@@ -233,15 +233,36 @@ def num_samples(demo: h5py.Group) -> int:
 
 
 def read_masks(f: h5py.File) -> dict[str, list[str]]:
-    """The train/valid split, as demo names (a file without one has none)."""
-    return {m: [n.decode() if isinstance(n, bytes) else str(n) for n in f[f"mask/{m}"][()]]
-            for m in ("train", "valid") if f"mask/{m}" in f}
+    """The train/valid split, as demo names (a file without one has none). The masks are often edited by hand (the
+    errors above say to), so a slip is refused here, where training and inspect read them: a demo in both masks (its
+    held-out error would be measured on a demo it trained on), or a name with no demo (it would be skipped without a
+    word)."""
+    masks = {m: [n.decode() if isinstance(n, bytes) else str(n) for n in f[f"mask/{m}"][()]]
+             for m in ("train", "valid") if f"mask/{m}" in f}
+    how = (f"Edit mask/train and mask/valid of {f.filename} so that each name is one of its demos (a data/demo_K group) "
+           "and in one mask only, or collect the dataset again.")
+    both = sorted(set(masks.get("train", [])) & set(masks.get("valid", [])), key=_demo_order)
+    if both:
+        raise DatasetError(f"{f.filename} lists {', '.join(both)} in both mask/train and mask/valid: a held-out demo that also "
+                           f"trains makes the held-out error meaningless. {how}")
+    demos = demo_keys(f)
+    for m, names in masks.items():
+        unknown = sorted(set(names) - set(demos), key=_demo_order)
+        if unknown:
+            raise DatasetError(f"{f.filename}: mask/{m} names {', '.join(unknown)}, which the file holds no demo for (its "
+                               f"demos: {', '.join(demos) or 'none'}); training would skip it without a word. {how}")
+    return masks
+
+
+def _demo_order(name: str) -> tuple[int, str]:
+    """demo_2 before demo_10; another name after the demos."""
+    m = _DEMO_RE.match(name)
+    return (int(m.group(1)), "") if m else (sys.maxsize, name)
 
 
 def demo_keys(f: h5py.File) -> list[str]:
     """Demo group names in numeric order (demo_2 before demo_10)."""
-    names = [k for k in f["data"].keys() if _DEMO_RE.match(k)]
-    return sorted(names, key=lambda k: int(_DEMO_RE.match(k).group(1)))
+    return sorted((k for k in f["data"].keys() if _DEMO_RE.match(k)), key=_demo_order)
 
 
 def open_dataset(path: str | os.PathLike) -> h5py.File:

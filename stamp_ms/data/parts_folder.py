@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
+import re
+import sys
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -19,6 +20,7 @@ from stamp_ms.config_diff import config_differences
 from stamp_ms.errors import DatasetError, StampError
 
 SETTINGS = "settings.json"
+PART_NAME = re.compile(r"^[a-z]+_\d+\.(h5|failed)$")  # attempt_000003.h5 / .failed (a collection), demo_000003.h5 (a recloud)
 
 
 class PartsFolder:
@@ -51,11 +53,26 @@ class PartsFolder:
         return self.root / name
 
     def parts(self, pattern: str = "*") -> list[Path]:
-        """The finished parts whose names match `pattern` (settings.json and half-written files are none)."""
-        return sorted(p for p in self.root.glob(pattern) if p.name != SETTINGS and not p.name.startswith(".tmp-"))
+        """The finished parts whose names match `pattern`: files named as a run names its parts (PART_NAME), so
+        settings.json, half-written files and anything a user put in the folder are none."""
+        return sorted(p for p in self.root.glob(pattern) if PART_NAME.match(p.name) and p.is_file() and not p.is_symlink())
 
     def remove(self) -> None:
-        shutil.rmtree(self.root)
+        """Delete what a run put here (settings.json, its parts, half-written files), then the folder if that leaves it
+        empty. Anything else is a user's (a training run started inside it, notes): it is kept, with the folder, and
+        a note on stderr says so, instead of going with the parts."""
+        ours = [self.root / SETTINGS, *self.root.glob(".tmp-*"), *self.parts()]
+        for p in ours:
+            if p.is_file() or p.is_symlink():
+                p.unlink()
+        others = sorted(p.name + ("/" if p.is_dir() else "") for p in self.root.iterdir())
+        if not others:
+            self.root.rmdir()
+            return
+        # a line of its own: the run's progress bar is still open on stderr here, its line not yet ended
+        print(f"\nnote: the {self.what}'s own files were removed from {self.root}, but the folder was kept: it also holds "
+              f"{', '.join(others[:5])}{' ...' if len(others) > 5 else ''}, which the {self.what} did not write. Move them "
+              f"elsewhere and delete the folder.", file=sys.stderr)
 
     def remove_if_unused(self) -> None:
         """Remove the folder if it holds no finished part (only settings.json, or a killed write's leftovers): a run

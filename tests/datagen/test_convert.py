@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 import zarr
 
+from envs.env_spec import EnvSpec
 from stamp_ms.data import WindowConfig, WindowDataset, read_info
+from stamp_ms.data.hdf5_format import open_dataset, read_masks
+from stamp_ms.errors import StampError
 from tests.conftest import REPO, run_cli
 
 
@@ -46,12 +49,14 @@ def test_dp3_zarr_converts_and_trains(tmp_path):
     r = subprocess.run([sys.executable, "train/run.py", "--data", str(out), "--preset", "tiny", "--steps", "2", "--batch-size", "16",
                         "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "no rollout evaluation" in r.stderr and (tmp_path / "run" / "latest.pt").exists()
+    assert "no rollout evaluation" in r.stderr and "converted from a DP3 zarr store" in r.stderr and "TypeError" not in r.stderr
+    assert (tmp_path / "run" / "latest.pt").exists()
     results = json.loads((tmp_path / "run" / "results.json").read_text())  # the held-out error only: no success rates
     assert "paper_style" not in results and "final_ema" not in results and results["steps"] == 2
     r = subprocess.run([sys.executable, "train/run.py", "--data", str(out), "--preset", "tiny", "--rollout-episodes", "2",
                         "--out", str(tmp_path / "asked")], cwd=REPO, capture_output=True, text=True)
-    assert r.returncode == 2 and "does not say how its environment was built" in r.stderr  # asked for: an error
+    assert r.returncode == 2 and "converted from a DP3 zarr store" in r.stderr and "cannot be rolled out" in r.stderr  # asked for: an error
+    assert "TypeError" not in r.stderr
     assert not (tmp_path / "asked").exists()
 
 
@@ -118,3 +123,56 @@ class _Payload:
         import os
 
         return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_converted_dp3_store_says_why_it_cannot_be_rolled_out(tmp_path):
+    """Fifth probe: eval.py and run.py said `(TypeError: ObsConfig.__init__() missing 1 required positional argument:
+    'camera'); was its dataset written by datagen/collect.py?` for such a file."""
+    src = tmp_path / "reach.zarr"
+    write_dp3_zarr(src)
+    out = tmp_path / "reach.h5"
+    assert run_cli("convert", "--from", "dp3-zarr", src, "--out", out, "--task", "reach").returncode == 0
+    with pytest.raises(StampError) as e:
+        EnvSpec.from_file(out)  # what a rollout of a checkpoint trained on it reads (EnvSpec.from_config)
+    assert str(e.value).startswith(f"{out}: its demos were converted from a DP3 zarr store ({src.resolve()}), which stores no camera")
+    assert "cannot be rolled out" in str(e.value) and "TypeError" not in str(e.value)
+
+
+@pytest.mark.parametrize("way, extra, says", [
+    (["--to", "lerobot"], ["--task", "push"], "--task does not apply to --to lerobot: it sets the task of an import"),
+    (["--to", "lerobot"], ["--valid-fraction", "0.5"], "--valid-fraction does not apply to --to lerobot: it sets the split an import"),
+    (["--to", "maniskill"], ["--suite", "metaworld"], "--suite does not apply to --to maniskill"),
+    (["--to", "maniskill"], ["--fps", "10"], "--fps does not apply to --to maniskill: it sets the frame rate the LeRobot"),
+    (["--to", "lerobot"], ["--rgb"], "--rgb does not apply to --to lerobot: it sets how the stored states are observed"),
+    (["--from", "dp3-zarr"], ["--num-points", "64"], "--num-points does not apply to --from dp3-zarr"),
+    (["--from", "dp3-zarr"], ["--replay-envs", "1"], "--replay-envs does not apply to --from dp3-zarr"),  # given, though the default
+    (["--from", "dp3-zarr"], ["--fps", "10"], "--fps does not apply to --from dp3-zarr"),
+    (["--from", "maniskill"], ["--suite", "adroit"], "--suite does not apply to --from maniskill"),
+    (["--from", "maniskill"], ["--device", "cpu"], None),  # applies: parsing passes it on (the input is not a trajectory)
+])
+def test_an_option_of_another_direction_is_refused_not_ignored(tmp_path, way, extra, says):
+    """Fifth probe, P11: `--to lerobot ... --task push` exported reach-v3 with rc 0, --valid-fraction was dropped."""
+    src = tmp_path / ("in.zarr" if "dp3-zarr" in way else "in.h5")
+    if "dp3-zarr" in way:
+        src.mkdir()
+    else:
+        src.write_bytes(b"refused before it is read")
+    r = run_cli("convert", *way, src, "--out", tmp_path / "out", *extra)
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists(), r.stderr
+    if says is None:
+        assert r.returncode == 2 and "does not apply" not in r.stderr, r.stderr
+    else:
+        assert r.returncode == 2 and r.stderr.splitlines()[-1].startswith(f"datagen/convert.py: error: {says}"), r.stderr
+
+
+def test_withheld_defaults_still_apply_where_the_option_belongs(tmp_path):
+    """--suite and --valid-fraction have parser defaults of None (to tell given from not given); not given, an import
+    still gets metaworld and a tenth held out."""
+    src = tmp_path / "reach.zarr"
+    write_dp3_zarr(src, ends=tuple(range(3, 31, 3)))  # 10 episodes: 0.1 holds one out
+    out = tmp_path / "reach.h5"
+    r = run_cli("convert", "--from", "dp3-zarr", src, "--out", out, "--task", "reach")
+    assert r.returncode == 0, r.stderr
+    assert read_info(out).suite == "metaworld"
+    with open_dataset(out) as f:
+        assert len(read_masks(f)["valid"]) == 1 and len(read_masks(f)["train"]) == 9

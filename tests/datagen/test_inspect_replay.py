@@ -1,4 +1,5 @@
 import json
+import shutil
 import subprocess
 import sys
 
@@ -81,3 +82,45 @@ def test_a_reader_that_stops_early_ends_inspect_quietly(reach_dataset):
                        capture_output=True, text=True, timeout=300)
     assert "Traceback" not in r.stderr and "BrokenPipeError" not in r.stderr, r.stderr
     assert r.stderr.split()[-1] == "141"  # as a C tool killed by SIGPIPE: `set -o pipefail` sees it
+
+
+@pytest.mark.slow
+def test_json_with_render_and_replay_keeps_stdout_one_json_object(reach_dataset, tmp_path):
+    """Fifth probe, P9: the `wrote` and `replay` lines followed the JSON on stdout, so `| python -m json.tool` failed."""
+    out, _ = reach_dataset
+    png = tmp_path / "c.png"
+    r = run_cli("inspect_dataset", out, "--render", png, "--frames", "2", "--replay", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)  # the whole of stdout
+    assert s["episodes"] == 2 and s["render"] == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert s["replay"]["demo"] == "demo_1" and s["replay"]["ok"] is True and s["replay"]["identical_clouds"] == s["replay"]["steps"]
+    assert f"wrote {png}" in r.stderr and "replay demo_1:" in r.stderr and "[OK]" in r.stderr
+
+
+def test_render_refuses_a_suffix_matplotlib_cannot_write_and_names_the_file_it_writes(reach_dataset, tmp_path):
+    """Fifth probe, P10: `--render x.h5` was a traceback after the summary; `--render noext` said `wrote noext` of noext.png."""
+    out, _ = reach_dataset
+    r = run_cli("inspect_dataset", out, "--render", tmp_path / "x.h5")
+    assert r.returncode == 2 and r.stdout == "" and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.splitlines()[-1].startswith("datagen/inspect_dataset.py: error: argument --render: matplotlib cannot write .h5 files")
+    assert list(tmp_path.iterdir()) == []
+    r = run_cli("inspect_dataset", out, "--render", tmp_path / "noext", "--frames", "1")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[-1] == f"wrote {tmp_path / 'noext.png'}" and [p.name for p in tmp_path.iterdir()] == ["noext.png"]
+
+
+@pytest.mark.parametrize("train, valid, says", [
+    (["demo_0", "demo_1"], ["demo_0"], "lists demo_0 in both mask/train and mask/valid"),
+    (["demo_1", "demo_7"], [], "mask/train names demo_7, which the file holds no demo for"),
+])
+def test_inspect_names_a_hand_edited_mask_slip(reach_dataset, tmp_path, train, valid, says):
+    """Fifth probe, P12: inspect printed `masks {'train': 3, 'valid': 1}` for an overlap; it now refuses the file as
+    training does, naming the demo and what to do."""
+    from tests.stamp_ms.data.test_hdf5_format import set_masks
+
+    bad = tmp_path / "edited.h5"
+    shutil.copyfile(reach_dataset[0], bad)
+    set_masks(bad, train, valid)
+    r = run_cli("inspect_dataset", bad)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"error: {bad}") and says in r.stderr and "in one mask only" in r.stderr, r.stderr

@@ -193,3 +193,29 @@ def test_a_parts_folder_refuses_parts_of_other_settings(tmp_path):
     assert [p.name for p in folder.parts()] == ["attempt_000000.h5"]  # the killed write's leftover is gone
     folder.remove()
     assert not folder.exists()
+
+
+def set_masks(path, train: list[str], valid: list[str]) -> None:
+    """Rewrite a file's split as a user does by hand, with h5py (the errors that name a damaged demo say to)."""
+    with h5py.File(path, "r+") as f:
+        for name, names in (("train", train), ("valid", valid)):
+            del f[f"mask/{name}"]
+            f[f"mask/{name}"] = np.array(names, dtype="S")
+
+
+@pytest.mark.parametrize("train, valid, says", [
+    (["demo_0", "demo_1", "demo_2"], ["demo_0"], "lists demo_0 in both mask/train and mask/valid: a held-out demo that also trains"),
+    (["demo_1", "demo_7"], ["demo_0"], "mask/train names demo_7, which the file holds no demo for (its demos: demo_0, demo_1, demo_2)"),
+    (["demo_0"], ["demo_1", "notes"], "mask/valid names notes, which the file holds no demo for"),
+])
+def test_hand_edited_masks_with_a_slip_are_refused_by_name(tmp_path, train, valid, says):
+    """P12 (fifth probe): an overlap measured the held-out error on a trained demo, and an unknown name was skipped."""
+    path = tmp_path / "d.h5"
+    write(path, [make_episode(5, seed=i) for i in range(3)])
+    set_masks(path, ["demo_2", "demo_0"], ["demo_1"])  # any order, any share: accepted
+    with open_dataset(path) as f:
+        assert read_masks(f) == {"train": ["demo_2", "demo_0"], "valid": ["demo_1"]}
+    set_masks(path, train, valid)
+    with pytest.raises(DatasetError) as e, open_dataset(path) as f:
+        read_masks(f)
+    assert says in str(e.value) and str(path) in str(e.value) and "in one mask only" in str(e.value)

@@ -109,3 +109,15 @@ def test_stretches_hold_exactly_the_windows(dataset_path, horizon_past):
             assert torch.equal(item["frame_timesteps"][frames], w["timesteps"])
             for key in ("actions", "action_pad", "past_actions", "past_action_mask"):
                 assert torch.equal(item[key][j], w[key]), (key, d, t0 + j)
+
+
+def test_training_refuses_a_demo_in_both_masks(dataset_path):
+    """The training read path (the trainer's WindowDataset of mask/train) refuses a hand-edited overlap by name."""
+    from stamp_ms.errors import DatasetError
+    from tests.stamp_ms.data.test_hdf5_format import set_masks
+
+    set_masks(dataset_path, ["demo_0", "demo_1"], ["demo_1"])
+    for split in ("train", "valid"):
+        with pytest.raises(DatasetError, match="lists demo_1 in both mask/train and mask/valid"):
+            WindowDataset(dataset_path, split=split)
+    assert len(WindowDataset(dataset_path, split=None).demos) == 2  # every demo, no mask read: nothing to refuse
