@@ -249,7 +249,7 @@ def _write_meta(root: Path, info: DatasetInfo, f: h5py.File, features: dict[str,
     serialised = {c: {k: v.tolist() for k, v in _lerobot_stats(c, s, features).items()} for c, s in stats.items()}
     (meta / "stats.json").write_text(json.dumps(serialised, indent=2))
     index = {d["demo"]: i for i, d in enumerate(demos)}
-    masks = {split: [index[n] for n in names if n in index] for split, names in read_masks(f).items()}
+    masks = {split: [index[n] for n in names] for split, names in read_masks(f).items()}  # read_masks: every name a demo
     stamp_ms = {"format_version": info.format_version, "source": str(Path(info.path).resolve()), "suite": info.suite,
                 "task": info.task, "env_args": info.env_args, "config": info.config, **info.extra,
                 "fps_source": f"{info.suite}'s control rate" if SUITE_FPS.get(info.suite) == fps else "given (--fps)",

@@ -77,7 +77,7 @@ def check_report_target(report: Path, ckpt: Path) -> None:
         old = json.loads(report.read_bytes()) if report.stat().st_size <= REPORT_MAX_BYTES else None
     except (OSError, ValueError):
         old = None
-    if not (isinstance(old, dict) and "complete" in old and "success_rate" in old):
+    if not (isinstance(old, dict) and "success_rate" in old and "episodes" in old):  # also reports from before "complete"
         raise StampError(f"--json {report} exists and is not a report of train/eval.py; it was left as it is: give another "
                          "path, or delete it first")
 
@@ -86,14 +86,14 @@ def main() -> int:
     args = build_parser().parse_args()
     if args.json:
         check_report_target(args.json, args.ckpt)
+    policy, ck = policy_from_checkpoint(args.ckpt, use_ema=not args.no_ema)
+    spec = rollout_spec(ck, str(args.ckpt), args.max_steps)
     if args.video:
         try:  # made now, not after the evaluation: a folder that cannot be made would lose the numbers
             args.video.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise StampError(f"--video {args.video} cannot be made ({e.strerror or e}): give a folder that can be written; "
                              "nothing was run") from None
-    policy, ck = policy_from_checkpoint(args.ckpt, use_ema=not args.no_ema)
-    spec = rollout_spec(ck, str(args.ckpt), args.max_steps)
     num_envs = min(args.num_envs, args.episodes)
     record = range(args.video_episodes) if args.video else ()
     full = args.full_episodes or runs_to_limit(spec)

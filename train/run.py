@@ -25,7 +25,6 @@ if __name__ == "__main__":  # first, before torch: the program restarts on tcmal
 
 import argparse
 import json
-import math
 import os
 import sys
 from dataclasses import fields
@@ -176,8 +175,6 @@ def parse_field_settings(items: list[str]) -> dict[str, Any]:
                 value = {"int": int, "float": float}.get(kind, str)(text)
         except ValueError:
             raise StampError(f"--policy-set {item!r}: {name} takes a {kind} value, got {text!r}") from None
-        if not all(math.isfinite(v) for v in (value if isinstance(value, tuple) else (value,)) if isinstance(v, float)):
-            raise StampError(f"--policy-set {item!r}: {name} must be a finite number (nan and inf are none)")
         out[name] = value
     return out
 
@@ -201,8 +198,10 @@ def train(args: argparse.Namespace, tcfg: TrainConfig, pcfg: PolicyConfig) -> in
     latest = args.out / "latest.pt"
     if latest.exists() and not args.resume:
         raise StampError(f"{latest} exists; pass --resume to continue it, or choose another --out (nothing was overwritten)")
-    if not latest.exists() and (done := [n for n in ("best.pt", "results.json") if (args.out / n).exists()]):
-        # another run's outputs (its latest.pt deleted to save space): a new run would leave them beside its own
+    if not latest.exists() and (args.out / "results.json").exists():
+        # a finished run's outputs (its latest.pt deleted to save space): a new run would leave them beside its own. A
+        # best.pt alone is no such proof: a run killed between best.pt and latest.pt leaves one, and its retry must go on
+        done = [n for n in ("best.pt", "results.json") if (args.out / n).exists()]
         raise StampError(f"{args.out} holds {' and '.join(done)} of an earlier run but no latest.pt to resume: a new run there "
                          f"would mix the two. Choose another --out, or delete {', '.join(done)} first (nothing was changed)")
     evaluator = make_evaluator(args) if int(os.environ.get("RANK", 0)) == 0 else None
@@ -295,7 +294,7 @@ def write_results(trainer: Trainer, evaluator: RolloutEvaluator | None, args: ar
     except OSError as e:
         raise StampError(write_failure(args.out / "results.json", e, f"the checkpoints are complete (latest.pt, step {trainer.state.step})",
                                        f"get the final numbers with `python train/eval.py --ckpt {args.out / 'latest.pt'} "
-                                       f"--episodes {args.final_episodes or 100} --json {args.out / 'results.json'}`")) from e
+                                       f"--episodes {args.final_episodes or 100} --json {args.out / 'eval.json'}`")) from e
     if "paper_style" in results:
         print(f"paper-style (best {len(best)} of {len(evals)} evaluations x {args.rollout_episodes} episodes): "
               f"{results['paper_style']['success_rate']:.3f}")

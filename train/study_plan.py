@@ -108,10 +108,11 @@ def chart_file(group: str) -> str:
     return f"{group.lower().replace(' ', '_')}.png"
 
 
-# A name that becomes a file or folder name: never empty, hidden, a path or "..". A group's name may hold spaces (its
-# chart's file name has _ for them; study_report).
+# A name that becomes a file or folder name: never empty, hidden, a path or "..". A group's name is free text (a table's
+# row, "MetaWorld Easy (21)") that only names its chart: it must not be empty, start with a dot or a space, or hold a
+# path separator or a control character.
 SAFE_NAME = r"[A-Za-z0-9][A-Za-z0-9._-]*"
-SAFE_GROUP_NAME = r"[A-Za-z0-9][A-Za-z0-9._ -]*"
+SAFE_GROUP_NAME = r"[^./\\\s][^/\\\x00-\x1f\x7f]*"
 
 
 @dataclass
@@ -223,8 +224,8 @@ def _check_group_names(path: Path, groups: list[Group]) -> None:
     name would keep one chart."""
     unsafe = [g.name for g in groups if not re.fullmatch(SAFE_GROUP_NAME, g.name)]
     if unsafe:
-        raise StampError(f"{path}: [[groups]] names {unsafe} are not file-name-safe (letters, digits, spaces, . _ -, not "
-                         "starting with a dot or space): each names its chart in the report")
+        raise StampError(f"{path}: [[groups]] names {unsafe} cannot name a chart file: a group's name must not be empty, "
+                         "start with a dot or a space, or hold / \\ or a control character")
     charts: dict[str, str] = {}
     for g in groups:
         if (other := charts.get(chart_file(g.name))) is not None:

@@ -17,9 +17,9 @@ from typing import Any
 
 from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
-from train.study_plan import StudyConfig, chart_file, load_study, run_dir, run_key
+from train.study_plan import StudyConfig, chart_file, load_study, run_key
 from train.study_rules import read_run
-from train.study_stages import BadRecord, evaluation_complete, is_number, is_whole, read_object, read_stage_record, record_field
+from train.study_stages import BadRecord, is_number, is_whole, read_object, read_stage_record, record_field
 
 # Table I of the STAMP paper (../shared/seeds/000_de6f605976022463.txt), success rate in %, mean ± std over seeds.
 # MetaWorld by the FlowPolicy grouping (Easy 21, Medium 4, Hard 4, Very hard 5); Adroit per task; "all" = Average.
@@ -79,8 +79,7 @@ def read_cells(out: Path, cfg: StudyConfig) -> list[Cell]:
                         if s.get("status") in ("failed", "blocked", "changed") and not c.problem:
                             c.problem = f"{s['status']}: {kind} ({s.get('reason', '')}{'; log ' + s['log'] if s.get('log') else ''})"
                     run, results, ev = read_run(out, cfg, g.suite, task, policy, seed, lambda rec, _: _read_paper_style(rec, c))
-                    if ev is not None and run.successes is not None and evaluation_complete(
-                            ev, Path(run_dir(g.suite, task, policy, seed)) / "latest.pt", seed):
+                    if run.successes is not None:  # a complete evaluation of this run's seed and checkpoint
                         c.final_ema, c.final_episodes = run.successes / run.episodes, run.episodes
                     if not c.problem and (results is None or c.final_ema is None):  # no rollouts in training: no paper-style number
                         c.problem = "missing: " + ("not trained" if results is None else "no final evaluation" if ev is None else
@@ -279,7 +278,7 @@ def write_report(out: Path, folder: Path | None = None) -> tuple[str, list[Path]
 
     cfg = load_study(out / "study.toml")
     cells = read_cells(out, cfg)
-    spent = stage_time(out)  # first: it names a damaged done/ record, which stage_commits would trip on
+    spent = stage_time(out)  # first: a damaged done/ record is named before any other output is made
     commits = stage_commits(out)
     md, rows = render(cfg, cells, spent + (f"; code: {', '.join(commits)}" if commits else ""))
     folder = folder or out / "report"

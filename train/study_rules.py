@@ -24,7 +24,17 @@ from stamp_ms.doc_blocks import filled_doc
 from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
 from train.study_plan import StudyConfig, load_study, plan_stages, run_dir
-from train.study_stages import BadRecord, is_number, is_whole, read_object, read_stage_record, record_field, record_path, show
+from train.study_stages import (
+    BadRecord,
+    evaluation_complete,
+    is_number,
+    is_whole,
+    read_object,
+    read_stage_record,
+    record_field,
+    record_path,
+    show,
+)
 
 
 @dataclass
@@ -74,8 +84,9 @@ def read_run(out: Path, cfg: StudyConfig, suite: str, task: str, variant: str, s
     this = {"suite": suite, "policy": cfg.arm(variant)[0], "seed": seed}  # its "task" is the env's id
     r = Run(variant, task, seed)
     results = _checked(out, out / rel / "results.json", "train", this, lambda rec: (read_results or _read_results)(rec, r))
-    ev = _checked(out, out / rel / "eval.json", "eval", {**this, "checkpoint": Path(rel) / "latest.pt"},
-                  lambda rec: _read_eval(rec, r))
+    checkpoint = Path(rel) / "latest.pt"
+    ev = _checked(out, out / rel / "eval.json", "eval", {**this, "checkpoint": checkpoint},
+                  lambda rec: _read_eval(rec, r, checkpoint, seed))
     return r, results, ev
 
 
@@ -125,12 +136,15 @@ def _read_results(results: dict[str, Any], r: Run) -> None:
         r.curve.append((step, float(mse)))
 
 
-def _read_eval(ev: dict[str, Any], r: Run) -> None:
-    """eval.json's successes into `r` where the evaluation is complete (a partial one says "complete": false)."""
+def _read_eval(ev: dict[str, Any], r: Run, checkpoint: Path, seed: int) -> None:
+    """eval.json's successes into `r` where it is a complete evaluation of this run's seed and checkpoint, as `run`
+    counts it done (evaluation_complete): a partial one ("complete": false), or one that names neither, is pending."""
     if record_field(ev, "complete", lambda v: isinstance(v, bool), "true or false"):
-        r.episodes = record_field(ev, "episodes", lambda v: is_whole(v) and v >= 1, "a whole number >= 1")
-        r.successes = record_field(ev, "successes", lambda v: is_whole(v) and 0 <= v <= r.episodes,
-                                   f"a whole number from 0 to its {r.episodes} episodes")
+        episodes = record_field(ev, "episodes", lambda v: is_whole(v) and v >= 1, "a whole number >= 1")
+        successes = record_field(ev, "successes", lambda v: is_whole(v) and 0 <= v <= episodes,
+                                 f"a whole number from 0 to its {episodes} episodes")
+        if evaluation_complete(ev, checkpoint, seed):
+            r.episodes, r.successes = episodes, successes
 
 
 def complete(runs: list[Run]) -> bool:
@@ -269,7 +283,7 @@ def rule_report_main(doc: str, study: str, tables: Callable[[Runs, StudyConfig, 
     args = report_parser(doc, files).parse_args(argv)
     cfg = read_study(args.out, study)
     runs = read_runs(args.out, cfg)
-    spent = compute_spent(args.out, cfg)  # first: it names a damaged done/ record, which stage_commits would trip on
+    spent = compute_spent(args.out, cfg)  # first: a damaged done/ record is named before any other output is made
     text = tables(runs, cfg, ", ".join(stage_commits(args.out)) or "none finished") + "\n\n" + spent
     outputs = {args.markdown: filled_doc(args.markdown, markers, text)} if args.markdown else {}
     new = {path: f.text(runs, cfg) for f in files if (path := getattr(args, f.flag.replace("-", "_"))) is not None}

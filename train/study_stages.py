@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -207,8 +208,6 @@ def keep_finished(stages: list[Stage], out: Path, to: Path) -> list[Stage]:
     without checkpoints, logs or datasets that a later `run` continues (copy it to a new --out) instead of starting
     again. The run collects each dataset again; one with the kept fingerprint counts as the same input. Every stage is
     checked, and every record read, before the first file is copied: a damaged one leaves `to` as it was."""
-    import shutil
-
     done = [s for s in stages if state_on_disk(s, out)[0] == "done"]
     records = {}
     for stage in done:
@@ -274,6 +273,20 @@ def finished_record(stage: Stage, out: Path, wall: float, attempts: int) -> dict
     return rec
 
 
+STALE_TRAINING = ("results.json", "best.pt", "metrics.jsonl", "learning_curve.png")
+
+
+def clear_stale_training(run: Path) -> None:
+    """Before a train stage that has no latest.pt to resume: remove what an earlier training left in its own run folder
+    (a kept study keeps results.json and the log without the checkpoint; `delete it and its stage runs again`), which
+    train/run.py would otherwise refuse as another run's. The folder is the stage's alone."""
+    if (run / "latest.pt").is_file():
+        return
+    for name in STALE_TRAINING:
+        (run / name).unlink(missing_ok=True)
+    shutil.rmtree(run / "tb", ignore_errors=True)
+
+
 def execute(stage: Stage, out: str, attempts: int, *upstream: dict[str, Any]) -> dict[str, Any]:
     """Run `stage` (after the stages it needs, whose results Ray passes in); never raises for a failing program."""
     out = Path(out)
@@ -287,6 +300,8 @@ def execute(stage: Stage, out: str, attempts: int, *upstream: dict[str, Any]) ->
     log = log_path(stage, out)
     log.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(record_path(stage.id, out, "started"), {"settings": stage.settings, "command": stage.shell})
+    if stage.kind == "train":
+        clear_stale_training(out / argv_value(stage, "--out"))
     t0 = time.time()
     rc = None
     for attempt in range(1, attempts + 1):

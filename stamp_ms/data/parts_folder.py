@@ -20,7 +20,7 @@ from stamp_ms.config_diff import config_differences
 from stamp_ms.errors import DatasetError, StampError
 
 SETTINGS = "settings.json"
-PART_NAME = re.compile(r"^[a-z]+_\d+\.(h5|failed)$")  # attempt_000003.h5 / .failed (a collection), demo_000003.h5 (a recloud)
+PART_NAME = re.compile(r"^(attempt_\d{6}\.(h5|failed)|demo_\d{6}\.h5)$")  # a collection's attempts, a recloud's demos
 
 
 class PartsFolder:
@@ -31,7 +31,9 @@ class PartsFolder:
         self.what = what
 
     def exists(self) -> bool:
-        return self.root.is_dir()
+        """Whether a run's folder is here: settings.json or a finished part. A folder that remove() kept for a user's
+        files is none, so the same command then says "nothing to do" instead of redoing its work."""
+        return (self.root / SETTINGS).is_file() or bool(self.parts())
 
     def open(self, settings: dict[str, Any], migrate: Callable[[dict[str, Any]], dict[str, Any]] = lambda d: d) -> None:
         """Create the folder or take up the one there; `migrate` brings the stored settings to today's form first."""

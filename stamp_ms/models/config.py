@@ -120,18 +120,20 @@ class PolicyConfig:
         if self.condition == "concat" and memory_parts:
             raise StampError(f"{', '.join(memory_parts)} are parts of the memory condition; with condition 'concat' "
                              "(the frames' tokens concatenated) switch them off")
-        floats = [f.name for f in fields(self) if f.type in ("float", float)]
-        if bad := [f"{n} = {getattr(self, n)}" for n in floats if not math.isfinite(getattr(self, n))]:
-            raise StampError(f"{', '.join(bad)}: every number of the policy's config must be finite")
-        if not 0.0 < self.cfm_delta_t < 0.5:
-            raise StampError(f"cfm_delta_t (--cfm-delta-t) must be in (0, 0.5), got {self.cfm_delta_t}")
+        numbers = {f.name: getattr(self, f.name) for f in fields(self) if "float" in str(f.type)}
+        if bad := [f"{n} = {v}" for n, v in numbers.items()
+                   if not all(math.isfinite(x) for x in (v if isinstance(v, tuple) else (v,)))]:
+            raise StampError(f"{', '.join(bad)}: every number of the policy's config must be finite (nan and inf are none)")
+        if small := [f"{n} = {getattr(self, n)}" for n in ("cfm_segments", "ddim_train_steps", "attn_heads", "max_episode_steps")
+                     if getattr(self, n) < 1]:
+            raise StampError(f"{', '.join(small)}: must be >= 1")
+        if not 0.0 < self.cfm_delta_t < 1.0 / self.cfm_segments:  # Δt within a segment: t + Δt must not cross two
+            raise StampError(f"cfm_delta_t (--cfm-delta-t) must be in (0, 1/K) = (0, {1.0 / self.cfm_segments:g}) for "
+                             f"K = cfm_segments = {self.cfm_segments}, got {self.cfm_delta_t}")
         if not (self.cfm_alpha >= 0.0 and 0.0 <= self.cfm_eps < 1.0):
             raise StampError(f"cfm_alpha must be >= 0 and cfm_eps in [0, 1), got {self.cfm_alpha} and {self.cfm_eps}")
         if not (self.ema_power > 0.0 and 0.0 <= self.ema_max_decay < 1.0):
             raise StampError(f"ema_power must be > 0 and ema_max_decay in [0, 1), got {self.ema_power} and {self.ema_max_decay}")
-        if small := [f"{n} = {getattr(self, n)}" for n in ("cfm_segments", "ddim_train_steps", "attn_heads", "max_episode_steps")
-                     if getattr(self, n) < 1]:
-            raise StampError(f"{', '.join(small)}: must be >= 1")
         if not 0.0 <= self.teacher_decay < 1.0:
             raise StampError(f"teacher_decay (--teacher-decay) must be in [0, 1), got {self.teacher_decay}")
         weights = self.cfm_segment_weights

@@ -87,7 +87,8 @@ def _study_folder(tmp_path: Path) -> None:
             run = tmp_path / "runs" / "metaworld" / "dial-turn" / v / f"seed{seed}"
             run.mkdir(parents=True)
             (run / "results.json").write_text(json.dumps({"held_out": [{"step": 290, "epoch": 10, "val_action_mse": 0.2}]}))
-            (run / "eval.json").write_text(json.dumps({"complete": True, "successes": k + extra, "episodes": 20}))
+            (run / "eval.json").write_text(json.dumps({"complete": True, "successes": k + extra, "episodes": 20, "seed": seed,
+                                                   "checkpoint": str(run.relative_to(tmp_path) / "latest.pt")}))
 
 
 def test_the_script_reads_a_study_folder(tmp_path):

@@ -215,7 +215,8 @@ def test_the_script_reads_a_study_folder_and_writes_between_the_markers(tmp_path
                 run.mkdir(parents=True)
                 (run / "results.json").write_text(json.dumps({"held_out": [{"step": 58, "epoch": 2, "val_action_mse": 0.5},
                                                                             {"step": 290, "epoch": 10, "val_action_mse": 0.14}]}))
-                (run / "eval.json").write_text(json.dumps({"complete": True, "successes": 7, "episodes": 20}))
+                (run / "eval.json").write_text(json.dumps({"complete": True, "successes": 7, "episodes": 20, "seed": seed,
+                                                       "checkpoint": str(run.relative_to(tmp_path) / "latest.pt")}))
     doc = tmp_path / "doc.md"
     doc.write_text(f"head\n{diag.START}\nold\n{diag.END}\ntail\n")
     r = subprocess.run([sys.executable, "scripts/stamp_diagnosis.py", str(tmp_path), "--markdown", str(doc),
@@ -250,7 +251,8 @@ def _study_folder(tmp_path: Path, finished: bool = False) -> Path:
                 run = out / "runs" / "metaworld" / task / v / f"seed{seed}"
                 run.mkdir(parents=True)
                 (run / "results.json").write_text(json.dumps({"held_out": [{"step": 290, "epoch": 10, "val_action_mse": 0.2}]}))
-                (run / "eval.json").write_text(json.dumps({"complete": True, "successes": 7, "episodes": 20}))
+                (run / "eval.json").write_text(json.dumps({"complete": True, "successes": 7, "episodes": 20, "seed": seed,
+                                                       "checkpoint": str(run.relative_to(out) / "latest.pt")}))
     return out
 
 

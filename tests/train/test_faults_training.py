@@ -334,6 +334,6 @@ def test_a_full_disk_while_writing_results_says_the_checkpoints_are_complete(sma
     err = capsys.readouterr().err
     assert e.value.code == 2 and "Traceback" not in err, err[-3000:]
     for words in (f"the disk is full while writing {out / 'results.json'}", "the checkpoints are complete (latest.pt, step 3)",
-                  f"train/eval.py --ckpt {out / 'latest.pt'} --episodes 1 --json {out / 'results.json'}"):
+                  f"train/eval.py --ckpt {out / 'latest.pt'} --episodes 1 --json {out / 'eval.json'}"):
         assert words in err, (words, err[-3000:])
     assert (out / "latest.pt").exists()

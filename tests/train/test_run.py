@@ -89,10 +89,10 @@ def test_issue23_switches_and_field_settings():
                        (("--policy-set", "policy=dp3"), "FIELD=VALUE"), (("--policy-set", "fuse_frame=maybe"), "bool"),
                        (("--policy-set", "condition=concat"), "memory condition"), (("--segment-weights", "1"), "one per segment"),
                        (("--policy-set", "teacher_decay=1.5"), "teacher_decay"),
-                       (("--policy-set", "cfm_delta_t=nan"), "cfm_delta_t must be a finite number"),  # "diverged" before
-                       (("--policy-set", "ema_power=nan"), "ema_power must be a finite number"),  # trained at max decay
-                       (("--policy-set", "cfm_segment_weights=1,inf"), "must be a finite number"),
-                       (("--policy-set", "cfm_delta_t=0.9"), r"cfm_delta_t \(--cfm-delta-t\) must be in \(0, 0.5\)"),
+                       (("--policy-set", "cfm_delta_t=nan"), "cfm_delta_t = nan: every number .* must be finite"),  # "diverged" before
+                       (("--policy-set", "ema_power=nan"), "ema_power = nan: every number"),  # trained at max decay
+                       (("--policy-set", "cfm_segment_weights=1,inf"), r"cfm_segment_weights = \(1.0, inf\): every number"),
+                       (("--policy-set", "cfm_delta_t=0.9"), r"cfm_delta_t \(--cfm-delta-t\) must be in \(0, 1/K\) = \(0, 0.5\)"),
                        (("--policy-set", "ema_max_decay=2"), "ema_max_decay in"), (("--policy-set", "cfm_segments=0"), ">= 1")):
         with pytest.raises(StampError, match=match):
             policy_config(parse(*bad))

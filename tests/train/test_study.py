@@ -20,7 +20,7 @@ from stamp_ms.errors import StampError
 from tests.conftest import REPO
 from train.study_plan import load_study, plan_stages, run_dir
 from train.study_report import Cell, render, write_report
-from train.study_stages import execute, keep_finished, read_json, record_path, state_on_disk
+from train.study_stages import clear_stale_training, execute, keep_finished, read_json, record_path, state_on_disk
 
 SMOKE = Path(REPO) / "studies" / "cpu-smoke.toml"
 
@@ -544,3 +544,19 @@ def test_a_stage_no_node_can_hold_is_refused_on_a_cluster_and_capped_on_a_local_
     gpu_stages = plan_stages(load_study(Path(REPO) / "studies" / "paper.toml"), "cuda")
     with pytest.raises(StampError, match=r"needs a GPU and 4 CPUs on one node"):
         fit_to_nodes(gpu_stages, [{"CPU": 16.0}, {"CPU": 2.0, "GPU": 1.0}], local=False)
+
+
+def test_a_train_stage_without_latest_pt_clears_what_an_earlier_training_left(tmp_path):
+    """A kept study keeps results.json and metrics.jsonl without the checkpoint; when its evaluation has not finished the
+    training runs again, and train/run.py refuses a folder with an earlier run's results.json: the stage clears its own
+    run folder first. With a latest.pt (a resume) nothing is touched."""
+    run = tmp_path / "runs" / "metaworld" / "button-press" / "stamp" / "seed0"
+    (run / "tb").mkdir(parents=True)
+    for name in ("results.json", "best.pt", "metrics.jsonl", "learning_curve.png", "eval.json"):
+        (run / name).write_text("old")
+    clear_stale_training(run)
+    assert sorted(p.name for p in run.iterdir()) == ["eval.json"]
+    (run / "latest.pt").write_text("ckpt")
+    (run / "results.json").write_text("old")
+    clear_stale_training(run)
+    assert sorted(p.name for p in run.iterdir()) == ["eval.json", "latest.pt", "results.json"]

@@ -27,10 +27,10 @@ def with_groups(*groups: tuple[str, list[str]]) -> str:
     return SMOKE.replace(GROUP, tables)
 
 
-@pytest.mark.parametrize("name", ["../../escaped", "a/b", "", ".hidden", " lead"])
+@pytest.mark.parametrize("name", ["../../escaped", "a/b", "a\\b", "", ".hidden", " lead", "tab\there"])
 def test_a_group_name_that_is_no_safe_file_name_is_refused(tmp_path, name):
     """Issue P6 of the fifth probe: the chart of ../../escaped was written outside the study, a/b failed in the report."""
-    with pytest.raises(StampError, match=r"\[\[groups\]\] names \[.*\] are not file-name-safe .*names its chart"):
+    with pytest.raises(StampError, match=r"\[\[groups\]\] names \[.*\] cannot name a chart file"):
         load_study(study(tmp_path, with_groups((name, ["button-press"]))))
 
 
@@ -41,8 +41,9 @@ def test_two_groups_whose_charts_share_a_file_are_refused(tmp_path, other):
 
 
 def test_a_group_name_with_spaces_names_its_chart(tmp_path):
-    cfg = load_study(study(tmp_path, with_groups(("MetaWorld Easy v2.1", ["button-press"]), ("Hard-ish", ["drawer-close"]))))
-    assert [chart_file(g.name) for g in cfg.groups] == ["metaworld_easy_v2.1.png", "hard-ish.png"]
+    cfg = load_study(study(tmp_path, with_groups(("MetaWorld Easy v2.1", ["button-press"]), ("Hard-ish", ["drawer-close"]),
+                                                 ("Medium (11), ä", ["reach"]))))
+    assert [chart_file(g.name) for g in cfg.groups] == ["metaworld_easy_v2.1.png", "hard-ish.png", "medium_(11),_ä.png"]
 
 
 @pytest.mark.parametrize("groups, first, second", [

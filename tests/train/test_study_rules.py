@@ -94,6 +94,9 @@ def test_a_run_is_read_and_missing_records_are_pending(tmp_path):
     assert read_runs(tmp_path, _cfg())["dp3"][0].successes is None
     _study(tmp_path, ev={**GOOD_EVAL, "checkpoint": "./runs/metaworld/reach/dp3/seed0/latest.pt"})  # the same file
     assert read_runs(tmp_path, _cfg())["dp3"][0].successes == 7
+    for missing in ("seed", "checkpoint"):  # pending, as `run` reruns it and the report leaves it out (counted before)
+        _study(tmp_path, ev={k: v for k, v in GOOD_EVAL.items() if k != missing})
+        assert read_runs(tmp_path, _cfg())["dp3"][0].successes is None
 
 
 def _held_out(**entry) -> dict:

@@ -26,10 +26,10 @@ def test_a_full_disk_after_a_part_keeps_the_parts_and_says_where(tmp_path):
     folder = PartsFolder(tmp_path / "out.h5.parts", "collection")
     with pytest.raises(StampError) as e, folder.failures_explained(tmp_path / "out.h5", "attempts"):
         folder.open({"a": 1})
-        folder.path("attempt_0.h5").write_bytes(b"done")
+        folder.path("attempt_000000.h5").write_bytes(b"done")
         raise FULL
     assert f"Finished attempts are kept in {folder.root}" in str(e.value) and "again to resume" in str(e.value)
-    assert [p.name for p in folder.parts()] == ["attempt_0.h5"]
+    assert [p.name for p in folder.parts()] == ["attempt_000000.h5"]
 
 
 def test_another_failure_passes_through_and_an_unused_folder_goes(tmp_path):
@@ -80,3 +80,7 @@ def test_a_collection_finishing_keeps_a_run_folder_made_inside_its_parts(tmp_pat
     assert r.returncode == 0 and read_info(out).num_demos == 2, r.stderr
     assert sorted(p.name for p in run.parent.iterdir()) == ["run"] and (run / "latest.pt").read_bytes() == b"a user's checkpoint"
     assert "\nnote: the collection's own files were removed from" in r.stderr and "it also holds run/" in r.stderr, r.stderr
+    written = out.stat().st_mtime_ns  # the kept folder holds no run of ours: the same command has nothing to do
+    r = run_cli("collect", *args)
+    assert r.returncode == 0 and "nothing to do" in r.stdout and "interrupted run" not in r.stdout, r.stdout + r.stderr
+    assert out.stat().st_mtime_ns == written and "folder was kept" not in r.stderr
