@@ -193,5 +193,6 @@ def main() -> int:
         print(json.dumps(s, indent=2))
     return code
 
+
 if __name__ == "__main__":
     run_main(main)
