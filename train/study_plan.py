@@ -113,6 +113,7 @@ def chart_file(group: str) -> str:
 # path separator or a control character.
 SAFE_NAME = r"[A-Za-z0-9][A-Za-z0-9._-]*"
 SAFE_GROUP_NAME = r"[^./\\\s][^/\\\x00-\x1f\x7f]*"
+ALL_GROUPS = "all"  # the report's row over every group
 
 
 @dataclass
@@ -221,11 +222,16 @@ def load_study(path: str | Path) -> StudyConfig:
 def _check_group_names(path: Path, groups: list[Group]) -> None:
     """Each group names its bar chart in the report folder: a name that is no file-name-safe word could write it
     elsewhere (../x) or fail only in the report at the study's end (a/b), and two groups whose charts share a file
-    name would keep one chart."""
+    name would keep one chart. With two groups or more the report adds a row over all of them, so no group may take
+    that row's name."""
     unsafe = [g.name for g in groups if not re.fullmatch(SAFE_GROUP_NAME, g.name)]
     if unsafe:
         raise StampError(f"{path}: [[groups]] names {unsafe} cannot name a chart file: a group's name must not be empty, "
                          "start with a dot or a space, or hold / \\ or a control character")
+    if len(groups) > 1 and (taken := [g.name for g in groups if g.name.strip().lower() == ALL_GROUPS]):
+        raise StampError(f"{path}: [[groups]] {taken[0]!r}: the report's row over all groups is called {ALL_GROUPS!r} (and "
+                         "sits beside the paper's average over its 37 tasks), so a group of that name would be a second "
+                         "such row: rename the group")
     charts: dict[str, str] = {}
     for g in groups:
         if (other := charts.get(chart_file(g.name))) is not None:

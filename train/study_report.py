@@ -17,9 +17,9 @@ from typing import Any
 
 from stamp_ms.errors import StampError
 from stamp_ms.source_version import stage_commits
-from train.study_plan import StudyConfig, chart_file, load_study, run_key
-from train.study_rules import read_run
-from train.study_stages import BadRecord, is_number, is_whole, read_object, read_stage_record, record_field
+from train.study_plan import ALL_GROUPS, StudyConfig, chart_file, load_study, run_key
+from train.study_rules import compute_spent, read_run
+from train.study_stages import BadRecord, is_number, is_whole, read_object, record_field
 
 # Table I of the STAMP paper (../shared/seeds/000_de6f605976022463.txt), success rate in %, mean ± std over seeds.
 # MetaWorld by the FlowPolicy grouping (Easy 21, Medium 4, Hard 4, Very hard 5); Adroit per task; "all" = Average.
@@ -162,22 +162,10 @@ def paper_text(policy: str, key: str, n_tasks: int) -> str:
     return f"{v[0]:g} ± {v[1]:g}" + (f" (its {total} tasks)" if total and total != n_tasks else "")
 
 
-def stage_time(out: Path) -> str:
-    """What the finished stages cost: their wall time by kind, from done/<stage>.json."""
-    by_kind: dict[str, list[float]] = {}
-    for path in sorted((out / "done").glob("*.json")):  # a damaged record: a StampError naming it (read_stage_record)
-        by_kind.setdefault(path.name.split("-", 1)[0], []).append((read_stage_record(path) or {}).get("wall_s", 0.0))
-    if not by_kind:
-        return "no stage has finished"
-    total = sum(map(sum, by_kind.values()))
-    parts = ", ".join(f"{k} {len(v)} × {statistics.fmean(v):.0f} s" for k, v in by_kind.items())
-    return f"{sum(map(len, by_kind.values()))} stages finished, {total / 3600:.2f} h of stage wall time in all ({parts} on average)"
-
-
 def render(cfg: StudyConfig, cells: list[Cell], compute: str = "") -> tuple[str, str]:
     """Markdown (group table, task table, runs without a number) and CSV (a row per task and per group)."""
     md = [f"## {cfg.name}: success rate (%), mean ± std over seeds", "", cfg.description.strip(), "",
-          f"Budget: {cfg.budget.strip() or 'as in the study file'}", "", *([f"Compute: {compute}.", ""] if compute else []),
+          f"Budget: {cfg.budget.strip() or 'as in the study file'}", "", *([compute, ""] if compute else []),
           f"The paper column: {PAPER_NOTE}.", "",
           "| group | policy | tasks × seeds | " + " | ".join(METRICS.values()) + " | episodes per run | paper |",
           "| --- | --- | --- | --- | --- | --- | --- |"]
@@ -202,7 +190,7 @@ def render(cfg: StudyConfig, cells: list[Cell], compute: str = "") -> tuple[str,
 
     groups = [(g.name, g.suite, [c for c in cells if c.group == g.name]) for g in cfg.groups]
     if len(groups) > 1:
-        groups.append(("all", "", cells))
+        groups.append((ALL_GROUPS, "", cells))
     for name, suite, gc in groups:
         n_tasks = len({(c.suite, c.task) for c in gc})
         for policy in cfg.policies:
@@ -278,9 +266,9 @@ def write_report(out: Path, folder: Path | None = None) -> tuple[str, list[Path]
 
     cfg = load_study(out / "study.toml")
     cells = read_cells(out, cfg)
-    spent = stage_time(out)  # first: a damaged done/ record is named before any other output is made
+    spent = compute_spent(out, cfg)  # first: a damaged done/ record is named before any other output is made
     commits = stage_commits(out)
-    md, rows = render(cfg, cells, spent + (f"; code: {', '.join(commits)}" if commits else ""))
+    md, rows = render(cfg, cells, spent + (f" Code: {', '.join(commits)}." if commits else ""))
     folder = folder or out / "report"
     folder.mkdir(parents=True, exist_ok=True)
     files = [write_text_atomic(folder / "table.md", md), write_text_atomic(folder / "table.csv", rows)]

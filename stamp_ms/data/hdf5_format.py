@@ -235,8 +235,8 @@ def num_samples(demo: h5py.Group) -> int:
 def read_masks(f: h5py.File) -> dict[str, list[str]]:
     """The train/valid split, as demo names (a file without one has none). The masks are often edited by hand (the
     errors above say to), so a slip is refused here, where training and inspect read them: a demo in both masks (its
-    held-out error would be measured on a demo it trained on), or a name with no demo (it would be skipped without a
-    word)."""
+    held-out error would be measured on a demo it trained on), a name listed twice (the mask's count would be wrong),
+    or a name with no demo (it would be skipped without a word)."""
     masks = {m: [n.decode() if isinstance(n, bytes) else str(n) for n in f[f"mask/{m}"][()]]
              for m in ("train", "valid") if f"mask/{m}" in f}
     how = (f"Edit mask/train and mask/valid of {f.filename} so that each name is one of its demos (a data/demo_K group) "
@@ -245,6 +245,11 @@ def read_masks(f: h5py.File) -> dict[str, list[str]]:
     if both:
         raise DatasetError(f"{f.filename} lists {', '.join(both)} in both mask/train and mask/valid: a held-out demo that also "
                            f"trains makes the held-out error meaningless. {how}")
+    for m, names in masks.items():
+        twice = sorted({n for n in names if names.count(n) > 1}, key=_demo_order)
+        if twice:
+            raise DatasetError(f"{f.filename}: mask/{m} lists {', '.join(twice)} more than once, so its count of "
+                               f"{len(names)} demos is not the {len(set(names))} it holds. {how}")
     demos = demo_keys(f)
     for m, names in masks.items():
         unknown = sorted(set(names) - set(demos), key=_demo_order)

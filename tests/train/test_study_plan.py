@@ -40,6 +40,15 @@ def test_two_groups_whose_charts_share_a_file_are_refused(tmp_path, other):
         load_study(study(tmp_path, with_groups(("A b", ["button-press"]), (other, ["drawer-close"]))))
 
 
+@pytest.mark.parametrize("name", ["all", "All", "ALL "])
+def test_a_group_named_as_the_reports_row_over_all_groups_is_refused(tmp_path, name):
+    """With two groups the report adds a row named "all" (beside the paper's 37-task average): a group of that name
+    would be a second row of the same name, with the paper's average beside it."""
+    with pytest.raises(StampError, match=rf"\[\[groups\]\] '{name}': the report's row over all groups is called 'all'"):
+        load_study(study(tmp_path, with_groups(("Easy", ["button-press"]), (name, ["drawer-close"]))))
+    assert load_study(study(tmp_path, with_groups(("all", ["button-press"])))).groups[0].name == "all"  # one group: no such row
+
+
 def test_a_group_name_with_spaces_names_its_chart(tmp_path):
     cfg = load_study(study(tmp_path, with_groups(("MetaWorld Easy v2.1", ["button-press"]), ("Hard-ish", ["drawer-close"]),
                                                  ("Medium (11), ä", ["reach"]))))

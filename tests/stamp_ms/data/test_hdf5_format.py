@@ -207,9 +207,11 @@ def set_masks(path, train: list[str], valid: list[str]) -> None:
     (["demo_0", "demo_1", "demo_2"], ["demo_0"], "lists demo_0 in both mask/train and mask/valid: a held-out demo that also trains"),
     (["demo_1", "demo_7"], ["demo_0"], "mask/train names demo_7, which the file holds no demo for (its demos: demo_0, demo_1, demo_2)"),
     (["demo_0"], ["demo_1", "notes"], "mask/valid names notes, which the file holds no demo for"),
+    (["demo_0", "demo_2", "demo_0"], ["demo_1"], "mask/train lists demo_0 more than once, so its count of 3 demos is not the 2"),
 ])
 def test_hand_edited_masks_with_a_slip_are_refused_by_name(tmp_path, train, valid, says):
-    """P12 (fifth probe): an overlap measured the held-out error on a trained demo, and an unknown name was skipped."""
+    """P12 (fifth probe): an overlap measured the held-out error on a trained demo, and an unknown name was skipped; a
+    name listed twice made the mask's count wrong."""
     path = tmp_path / "d.h5"
     write(path, [make_episode(5, seed=i) for i in range(3)])
     set_masks(path, ["demo_2", "demo_0"], ["demo_1"])  # any order, any share: accepted
