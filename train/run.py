@@ -103,19 +103,20 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--time-index", choices=["absolute", "window", "none"], default=STAMP_TIME_INDEX,
                    help="stamp: the frames' time embedding indexes the episode step, or the step within the window; none: "
                    f"no time embedding, as the baselines (default {STAMP_TIME_INDEX})")
-    a.add_argument("--teacher", choices=CHOICES["teacher"], help="stamp: consistency-FM teacher θ⁻ (default eval-ema, the "
-                   "evaluation EMA; ema: an EMA of its own with --teacher-decay; stopgrad: the online weights without "
-                   "gradient, as Consistency-FM; online: with gradient, as FlowPolicy trains, flowpolicy's default)")
+    a.add_argument("--teacher", choices=CHOICES["teacher"], help=f"stamp: consistency-FM teacher θ⁻ (default {_STAMP.teacher}; "
+                   "eval-ema: the evaluation EMA; ema: an EMA of its own with --teacher-decay; stopgrad: the online weights "
+                   "without gradient, as Consistency-FM; online: with gradient, as FlowPolicy trains, flowpolicy's default)")
     a.add_argument("--teacher-decay", type=fraction, help=f"stamp, --teacher ema: the teacher EMA's constant decay "
-                   f"(default {PolicyConfig.teacher_decay})")
+                   f"(default {_STAMP.teacher_decay})")
     a.add_argument("--inpaint-prob", type=probability, help=f"stamp: probability that a training sample reveals a prefix "
-                   f"of its future actions (default {PolicyConfig.inpaint_prob}; 0: no inpainting, as the baselines)")
+                   f"of its future actions (default {_STAMP.inpaint_prob}; 0: no inpainting, as the baselines)")
     a.add_argument("--segment-weights", type=non_negative_float, nargs="+", metavar="W",
                    help="stamp: λ^i of eq. 15, one weight per consistency-FM segment (default: uniform)")
     a.add_argument("--policy-set", nargs="+", action="extend", default=[], metavar="FIELD=VALUE",
                    help="set any PolicyConfig field (stamp_ms/models/config.py), e.g. condition=concat num_points=512 "
                    "fuse_frame=false; applied last, on any policy (the diagnosis study's ladder uses it)")
-    a.add_argument("--cfm-delta-t", type=Real(0.0, 0.5, low_open=True, high_open=True), help="consistency-FM time step Δt (spec default 0.01; larger learns faster on short CPU runs)")
+    a.add_argument("--cfm-delta-t", type=Real(0.0, 0.5, low_open=True, high_open=True), help=f"consistency-FM time step Δt (default: stamp {_STAMP.cfm_delta_t:g}, "
+                   f"flowpolicy {make_config('flowpolicy').cfm_delta_t:g}; the spec's 0.01)")
     a.add_argument("--inference-steps", type=positive_int, help="NFE for flow policies (default 1), DDIM steps for dp3 (default 10)")
     a.add_argument("--n-act", type=positive_int, help="actions executed per policy call, from a_t on (default 3 for every policy, "
                    "as DP3 and FlowPolicy on MetaWorld)")
