@@ -111,6 +111,13 @@ class PolicyAgent:
             chunk = self.policy.predict_action({**window, **past}, noise=noise)
         return chunk.float()
 
+    def force_past_actions(self, env_ids: Sequence[int], actions: ArrayLike) -> None:
+        """Replace the actions that `env_ids` just executed by `actions` (len(env_ids), D_a) in what the next plans
+        condition on: teacher forcing, where a stored demo's actions were executed instead of the agent's."""
+        if self.cfg.past_actions:
+            idx = torch.as_tensor(np.asarray(env_ids, dtype=np.int64), device=self.device)
+            self.past[idx, -1] = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
+
     @torch.no_grad()
     def act(self, obs: dict[str, ArrayLike], env_ids: Sequence[int]) -> torch.Tensor:
         """obs: point_cloud (E, N, 3), agent_pos (E, D_s) of all E envs (numpy or torch, any device);

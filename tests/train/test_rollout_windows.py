@@ -1,7 +1,7 @@
 """Issue #23: the windows the evaluation agent builds in closed loop are the windows training read from the file.
 
-A stored demo is replayed through `PolicyAgent` (its observations fed in order, its own actions as the past actions:
-teacher forcing), with a real checkpoint. Every window the agent hands the policy (clouds, agent_pos, time indices,
+A stored demo is replayed through `PolicyAgent` (`stamp_ms.rollout.demo_replay`: its observations fed in order, its
+own actions as the past actions: teacher forcing), with a real checkpoint. Every window the agent hands the policy (clouds, agent_pos, time indices,
 past actions and their mask, the padding at the episode's start) must equal `WindowDataset.read_window` at that
 step, the executed actions must be the policy's actions on the dataset's window with the agent's noise, and the
 streaming agent (STAMP's memory carried across steps) must act as the full-window one.
@@ -16,14 +16,15 @@ import torch
 
 from stamp_ms.checkpoint import policy_from_checkpoint
 from stamp_ms.data import WindowDataset
-from stamp_ms.rollout.agent import PolicyAgent, chunk_noise
+from stamp_ms.rollout.agent import chunk_noise
+from stamp_ms.rollout.demo_replay import replay_demo
 from tests.train.conftest import tiny_checkpoint
 
 NOISE_KEY = 7
 
 
 def replay(policy, demo: dict[str, np.ndarray], streaming: bool) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
-    """The demo's frames through an agent whose past actions are the demo's; its actions and the windows it planned on."""
+    """The demo through `replay_demo` (its actions as the past actions); the agent's actions and the windows it planned on."""
     seen: list[dict[str, torch.Tensor]] = []
     plan = policy.predict_action
 
@@ -33,19 +34,10 @@ def replay(policy, demo: dict[str, np.ndarray], streaming: bool) -> tuple[torch.
 
     policy.predict_action = recording  # the real policy, its inputs kept
     try:
-        T, k = len(demo["actions"]), policy.cfg.past_actions
-        agent = PolicyAgent(policy, 1, streaming=streaming, max_steps=T)
-        agent.start(0, NOISE_KEY)
-        actions = []
-        for t in range(T):
-            actions.append(agent.act({"point_cloud": demo["point_cloud"][t][None], "agent_pos": demo["agent_pos"][t][None]}, [0])[0])
-            past = np.zeros((k, demo["actions"].shape[1]), np.float32)  # a_{t-k+1} .. a_t, zeros before the episode
-            lo = max(0, t + 1 - k)
-            past[k - (t + 1 - lo):] = demo["actions"][lo:t + 1]
-            agent.past[0] = torch.as_tensor(past)
+        actions = replay_demo(policy, demo, NOISE_KEY, streaming=streaming)
     finally:
         del policy.predict_action
-    return torch.stack(actions), seen
+    return actions, seen
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +64,7 @@ def test_every_window_of_a_replayed_demo_is_the_training_window(trained, small_d
         for key in ("point_cloud", "agent_pos", "timesteps", "past_actions", "past_action_mask"):
             assert torch.equal(window[key].to(stored[key].dtype), stored[key]), (t, key)
         chunk = policy.predict_action({k: stored[k] for k in window}, noise=chunk_noise(NOISE_KEY, j, cfg.action_horizon, cfg.action_dim)[None])
-        executed = torch.clamp(chunk[0, :n_act], -1.0, 1.0)[: T - t]
+        executed = chunk[0, :n_act][: T - t]  # replay_demo does not clip to the environment's bounds
         assert torch.equal(actions[t:t + n_act], executed), t
     assert seen[0]["timesteps"].eq(0).all() and not seen[0]["past_action_mask"].any()  # the episode's start: frame 0 repeated
 
