@@ -3,22 +3,25 @@
 A checkpoint's held-out action MSE is measured on `WindowDataset`'s windows of the held-out demos (mask/valid): one
 prediction per step, its first n_act actions against the demo's. A rollout instead goes through `PolicyAgent`, which
 builds its windows itself (history, time indices, past actions, padding at the episode's start) and plans one chunk
-every n_act steps. This script plays each held-out demo through the agent in open loop (its observations in order,
-its own actions as the past actions: `stamp_ms.rollout.demo_replay`) and reports, per checkpoint:
+every n_act steps. This script plays each held-out demo through the agent in open loop (the demo's observations in
+order, the demo's actions as the past actions: `stamp_ms.rollout.demo_replay`), with the full window and, for STAMP,
+with its streaming memory, and sets beside it the same policy on the dataset's windows at the agent's steps
+(t = 0, n_act, 2 n_act, ...; the actions it executes, none past the episode's end).
 
-- the held-out MSE that training logged at the checkpoint's step (its run folder's metrics.jsonl), and the same
-  number recomputed here with the run's seed: equal within 1e-6 (relative), or the weights are not the ones that
-  were measured;
-- the held-out MSE over `--draws` noise draws (mean ± sd);
-- the agent's open-loop error over `--draws` episode noise keys, with the full window and with STAMP's streaming
-  memory (mean ± sd);
-- the largest gap between the agent's actions and the policy's actions on the dataset's windows at the agent's
-  steps with the agent's noise: 0 up to float rounding when every window the agent builds is the training window.
+**The rule, declared here before the runs.** In every agent mode:
+1. *Same windows:* the largest gap between the agent's actions and the policy's actions on the dataset's windows,
+   with the agent's own noise (episode key 0), is below 1e-4 (float32 rounding of the same computation;
+   tests/train/test_rollout_windows.py asserts exact equality on a tiny checkpoint).
+2. *Same error:* the agent's open-loop error over `--draws` episode noise keys and the dataset windows' error over
+   `--draws` noise draws (mean squared error per executed step, pooled over the held-out demos) differ by at most 2
+   standard errors of the difference (sd/√draws each), the diagnosis's success test.
 
-**The rule, declared here before the runs:** the agent's error equals the held-out MSE when the gap of the two means
-is within 2 standard errors of the difference (sd/√draws each), as the diagnosis's success test; and the agent's
-actions are the training windows' when the largest gap is below 1e-4 (float32 rounding; the window test in
-tests/train/test_rollout_windows.py asserts exact equality on a tiny checkpoint).
+Beside the rule, not judged by it:
+- the held-out MSE as training logged it at the checkpoint's step (metrics.jsonl beside the checkpoint) and the
+  same number recomputed here with the run's seed (equal within a relative 1e-6 for a CPU-trained run, or the
+  weights are not the ones measured);
+- the gap between that number (every window, the padded targets at an episode's end, up to 512 windows) and the
+  dataset windows' error at the agent's steps: what measuring a third of the windows changes.
 
   python scripts/open_loop_error.py --data runs/study-diagnosis/data/metaworld/plate-slide.h5 \\
       --ckpt runs/open-loop/t-online-dt0.1-seed0/latest.pt --json docs/results/stamp-diagnosis/open_loop.json
@@ -28,21 +31,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stamp_ms.atomic_files import write_text_atomic  # noqa: E402
-from stamp_ms.checkpoint import policy_from_checkpoint  # noqa: E402
+from stamp_ms.atomic_files import replace_file  # noqa: E402
+from stamp_ms.checkpoint import checkpoint_dataset, dataset_identity, policy_from_checkpoint  # noqa: E402
 from stamp_ms.cli import DefaultsHelpFormatter, Integer, input_file, output_file, run_main  # noqa: E402
+from stamp_ms.config_diff import config_differences  # noqa: E402
 from stamp_ms.data import WindowDataset  # noqa: E402
-from stamp_ms.data.hdf5_format import demo_group, open_dataset, read_array  # noqa: E402
+from stamp_ms.data.hdf5_format import demo_group, open_dataset, read_array, read_info  # noqa: E402
 from stamp_ms.errors import StampError  # noqa: E402
 from stamp_ms.models.policy import Policy  # noqa: E402
 from stamp_ms.rollout.agent import chunk_noise  # noqa: E402
@@ -52,6 +57,8 @@ from train.trainer import held_out_action_error  # noqa: E402
 LOGGED = "eval/val_action_mse"  # what the trainer writes to metrics.jsonl at each evaluation
 LOGGED_EQUAL = 1e-6  # relative: the same computation on the same weights, seed and windows
 ACTIONS_EQUAL = 1e-4  # the rule's bound on the largest action gap (float32 rounding of the same computation)
+BATCH = 64  # windows per forward pass, as held_out_action_error
+Noise = Callable[[int, int], dict[str, Any]]  # (first chunk, chunks) -> predict_action's noise argument
 
 
 def held_out_demos(data: Path, ds: WindowDataset) -> list[dict[str, np.ndarray]]:
@@ -80,70 +87,103 @@ def logged_mse(ckpt: Path, step: int) -> float | None:
     return found
 
 
-def agent_error(policy: Policy, demos: list[dict[str, np.ndarray]], key: int, streaming: bool) -> float:
-    """Mean squared error of the agent's actions against the demos', per executed step."""
-    se = [((replay_demo(policy, d, key, streaming) - torch.as_tensor(d["actions"])) ** 2).mean(dim=1) for d in demos]
-    return float(torch.cat(se).mean())
+def window_actions(policy: Policy, ds: WindowDataset, demo: int, T: int, noise: Noise) -> torch.Tensor:
+    """The actions (T, D_a) the policy executes from the dataset's windows at the agent's steps: chunk j planned at
+    t = j n_act, its first n_act actions, none past the episode's end. `noise(first_chunk, chunks)` gives
+    predict_action's noise argument for a batch of chunks."""
+    n, chunks = policy.cfg.n_action_steps, []
+    steps = list(range(0, T, n))
+    for lo in range(0, len(steps), BATCH):
+        windows = [ds.read_window(demo, t) for t in steps[lo:lo + BATCH]]
+        batch = {k: torch.as_tensor(np.stack([w[k] for w in windows])) for k in windows[0]}
+        chunks.append(policy.predict_action(batch, **noise(lo, len(windows)))[:, :n])
+    return torch.cat(chunks).flatten(0, 1)[:T]
 
 
-def window_gap(policy: Policy, ds: WindowDataset, demos: list[dict[str, np.ndarray]], key: int) -> float:
-    """The largest |agent action - the policy's action on the dataset's window at the agent's step, same noise|."""
-    cfg, gap = policy.cfg, 0.0
-    for i, demo in enumerate(demos):
-        agent = replay_demo(policy, demo, key, streaming=policy.uses_memory)
-        T, n = len(demo["actions"]), cfg.n_action_steps
-        for j, t in enumerate(range(0, T, n)):
-            window = {k: torch.as_tensor(v)[None] for k, v in ds.read_window(i, t).items()}
-            chunk = policy.predict_action(window, noise=chunk_noise(key, j, cfg.action_horizon, cfg.action_dim)[None])
-            gap = max(gap, float((agent[t:t + n] - chunk[0, :n][: T - t]).abs().max()))
-    return gap
+def drawn_noise(seed: int) -> Noise:
+    """Fresh noise from one generator, as held_out_action_error draws it."""
+    g = torch.Generator().manual_seed(seed)
+    return lambda first, chunks: {"generator": g}
+
+
+def agent_noise(key: int, horizon: int, action_dim: int) -> Noise:
+    """The noise of the agent's chunks in an episode with noise key `key`."""
+    return lambda first, chunks: {"noise": torch.stack([chunk_noise(key, j, horizon, action_dim) for j in range(first, first + chunks)])}
+
+
+def step_error(actions: list[torch.Tensor], demos: list[dict[str, np.ndarray]]) -> float:
+    """Mean squared error per executed step, pooled over the demos."""
+    return float(torch.cat([((a - torch.as_tensor(d["actions"])) ** 2).mean(dim=1) for a, d in zip(actions, demos, strict=True)]).mean())
 
 
 def mean_sd(values: list[float]) -> tuple[float, float]:
-    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+    return statistics.fmean(values), statistics.stdev(values)
+
+
+def logged_check(ck: dict[str, Any], logged: float | None, recomputed: float) -> tuple[bool | None, str]:
+    """Whether the recomputed held-out MSE is the logged one, or why that cannot be told."""
+    device = str(ck["train_config"].get("device", "cpu"))
+    if logged is None:
+        return None, "nothing logged at its step"
+    if device != "cpu":  # the trainer drew the evaluation's noise on its device: another stream of numbers
+        return None, f"trained on {device}: its logged number drew its noise there"
+    same = math.isclose(logged, recomputed, rel_tol=LOGGED_EQUAL, abs_tol=1e-12)
+    return same, "" if same else "not the logged weights"
 
 
 def check(ckpt: Path, data: Path, draws: int) -> dict[str, Any]:
     policy, ck = policy_from_checkpoint(ckpt)
+    if diffs := config_differences(dataset_identity(ck["dataset"]), dataset_identity(checkpoint_dataset(read_info(data)))):
+        raise StampError(f"{ckpt} was trained on another dataset ({ck['dataset'].get('path')}), not {data}:\n  "
+                         + "\n  ".join(diffs) + f"\nGive the --data it was trained on ({ck['dataset'].get('path')}).")
     cfg = policy.cfg
     ds = WindowDataset(data, cfg.window_config(), split="valid")
     if not ds.demos:
         raise StampError(f"{data} holds no held-out demos (mask/valid): the open-loop check compares against their error")
     demos = held_out_demos(data, ds)
-    step, seed = int(ck["state"]["step"]), int(ck.get("train_config", {}).get("seed", 0))
+    lengths = [len(d["actions"]) for d in demos]
+    step, seed = int(ck["state"]["step"]), int(ck["train_config"]["seed"])
     with torch.no_grad():
-        held = [held_out_action_error(policy, str(data), cfg, seed=s)["val_action_mse"] for s in range(draws)]
         recomputed = held_out_action_error(policy, str(data), cfg, seed=seed)["val_action_mse"]
+        drawn = []
+        for s in range(draws):  # one generator per draw, across the demos
+            noise = drawn_noise(s)
+            drawn.append(step_error([window_actions(policy, ds, i, T, noise) for i, T in enumerate(lengths)], demos))
+        same_noise = [window_actions(policy, ds, i, T, agent_noise(0, cfg.action_horizon, cfg.action_dim)) for i, T in enumerate(lengths)]
         modes = {"full window": False, **({"streaming": True} if policy.uses_memory else {})}
-        agent = {mode: [agent_error(policy, demos, key, streaming) for key in range(draws)] for mode, streaming in modes.items()}
-        gap = window_gap(policy, ds, demos, key=0)
-    h_mean, h_sd = mean_sd(held)
+        replays = {mode: [[replay_demo(policy, d, key, streaming) for d in demos] for key in range(draws)] for mode, streaming in modes.items()}
     logged = logged_mse(ckpt, step)
-    row: dict[str, Any] = {"checkpoint": str(ckpt), "step": step, "seed": seed, "held_out_demos": len(demos),
-                           "steps": sum(len(d["actions"]) for d in demos), "logged_mse": logged,
-                           "recomputed_mse": recomputed, "held_out_mse": [h_mean, h_sd], "draws": draws,
-                           "logged_equal": None if logged is None else abs(logged - recomputed) <= LOGGED_EQUAL * max(1.0, logged),
-                           "largest_action_gap": gap, "actions_equal": gap < ACTIONS_EQUAL, "agent": {}}
-    for mode, errors in agent.items():
+    logged_equal, logged_why = logged_check(ck, logged, recomputed)
+    w_mean, w_sd = mean_sd(drawn)
+    row: dict[str, Any] = {"checkpoint": str(ckpt), "step": step, "seed": seed, "held_out_demos": len(demos), "steps": sum(lengths),
+                           "n_act": cfg.n_action_steps, "draws": draws, "logged_mse": logged, "recomputed_mse": recomputed,
+                           "logged_equal": logged_equal, "logged_why": logged_why, "windows_at_agent_steps": [w_mean, w_sd], "window_draws": drawn,
+                           "subset_gap": w_mean - recomputed, "agent": {}}
+    for mode, runs in replays.items():
+        errors = [step_error(r, demos) for r in runs]
         a_mean, a_sd = mean_sd(errors)
-        two_se = 2 * (h_sd ** 2 / draws + a_sd ** 2 / draws) ** 0.5
-        row["agent"][mode] = {"error": [a_mean, a_sd], "gap": a_mean - h_mean, "two_se": two_se,
-                              "equal": abs(a_mean - h_mean) <= two_se}
+        gap = max(float((a - w).abs().max()) for a, w in zip(runs[0], same_noise, strict=True))
+        two_se = 2 * math.sqrt(w_sd ** 2 / draws + a_sd ** 2 / draws)
+        row["agent"][mode] = {"error": [a_mean, a_sd], "errors": errors, "gap": a_mean - w_mean, "two_se": two_se,
+                              "largest_action_gap": gap, "same_windows": gap < ACTIONS_EQUAL,
+                              "same_error": abs(a_mean - w_mean) <= two_se}
+    row["holds"] = all(a["same_windows"] and a["same_error"] for a in row["agent"].values())
     return row
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| checkpoint | held-out steps | logged MSE | recomputed | held-out MSE (draws) | agent, full window | "
-             "agent, streaming | largest action gap | verdict |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| checkpoint | held-out steps | mode | agent open loop | dataset windows at its steps | gap ± 2 SE | largest action "
+             "gap | rule | held-out MSE logged / recomputed | subset gap |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    ms = "{:.5f} ± {:.5f}".format
     for r in rows:
-        ms = "{:.4f} ± {:.4f}".format
-        agents = [ms(*r["agent"][m]["error"]) if m in r["agent"] else "—" for m in ("full window", "streaming")]
         logged = "—" if r["logged_mse"] is None else f"{r['logged_mse']:.6f}"
-        equal = all(a["equal"] for a in r["agent"].values())
-        verdict = ("equal" if equal else "differs") + (", same windows" if r["actions_equal"] else ", other windows")
-        verdict += {True: "", None: ", nothing logged at its step", False: ", not the logged weights"}[r["logged_equal"]]
-        lines.append(f"| {r['checkpoint']} | {r['steps']} | {logged} | {r['recomputed_mse']:.6f} | {ms(*r['held_out_mse'])} | "
-                     f"{agents[0]} | {agents[1]} | {r['largest_action_gap']:.1e} | {verdict} |")
+        held = f"{logged} / {r['recomputed_mse']:.6f}" + (f" ({r['logged_why']})" if r["logged_why"] else "")
+        for mode, a in r["agent"].items():
+            verdict = "holds" if a["same_windows"] and a["same_error"] else \
+                ", ".join(w for w, ok in (("other windows", a["same_windows"]), ("other error", a["same_error"])) if not ok)
+            lines.append(f"| {r['checkpoint']} | {r['steps']} | {mode} | {ms(*a['error'])} | {ms(*r['windows_at_agent_steps'])} | "
+                         f"{a['gap']:+.5f} ± {a['two_se']:.5f} | {a['largest_action_gap']:.1e} | {verdict} | {held} | "
+                         f"{r['subset_gap']:+.5f} |")
     return "\n".join(lines)
 
 
@@ -153,9 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt", type=input_file, nargs="+", required=True, help="checkpoints (latest.pt of a run folder: "
                    "its metrics.jsonl gives the logged held-out MSE)")
     p.add_argument("--data", type=input_file, required=True, help="the dataset they were trained on (its held-out demos are used)")
-    p.add_argument("--draws", type=Integer(2, 1000), default=8, help="noise draws of the held-out MSE, and episode noise keys "
-                   "of the agent (at least 2: the rule compares two means by their standard errors)")
-    p.add_argument("--json", type=output_file, help="write the rows here (a new file, or this script's earlier one)")
+    p.add_argument("--draws", type=Integer(4, 1000), default=8, help="noise draws of the dataset windows, and episode noise "
+                   "keys of the agent (at least 4: the rule compares two means by their standard errors)")
+    p.add_argument("--json", type=output_file, help="write the rows here (a file there is replaced)")
     return p
 
 
@@ -166,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [check(c, args.data, args.draws) for c in args.ckpt]
     print(table(rows))
     if args.json:
-        write_text_atomic(args.json, json.dumps(rows, indent=1) + "\n")
+        replace_file(args.json, (json.dumps(rows, indent=1) + "\n").encode())
         print(f"wrote {args.json}")
     return 0
 

@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set any PolicyConfig field (stamp_ms/models/config.py), e.g. condition=concat num_points=512 "
                    "fuse_frame=false; applied last, on any policy (the diagnosis study's ladder uses it)")
     a.add_argument("--cfm-delta-t", type=Real(0.0, 0.5, low_open=True, high_open=True), help=f"consistency-FM time step Δt (default: stamp {_STAMP.cfm_delta_t:g}, "
-                   f"flowpolicy {make_config('flowpolicy').cfm_delta_t:g}; the spec's 0.01)")
+                   f"flowpolicy {make_config('flowpolicy').cfm_delta_t:g} as its repository)")
     a.add_argument("--inference-steps", type=positive_int, help="NFE for flow policies (default 1), DDIM steps for dp3 (default 10)")
     a.add_argument("--n-act", type=positive_int, help="actions executed per policy call, from a_t on (default 3 for every policy, "
                    "as DP3 and FlowPolicy on MetaWorld)")

@@ -19,6 +19,7 @@ import json
 import os
 import re
 import sys
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -240,13 +241,13 @@ def read_masks(f: h5py.File) -> dict[str, list[str]]:
     masks = {m: [n.decode() if isinstance(n, bytes) else str(n) for n in f[f"mask/{m}"][()]]
              for m in ("train", "valid") if f"mask/{m}" in f}
     how = (f"Edit mask/train and mask/valid of {f.filename} so that each name is one of its demos (a data/demo_K group) "
-           "and in one mask only, or collect the dataset again.")
+           "and in one mask only, once, or collect the dataset again.")
     both = sorted(set(masks.get("train", [])) & set(masks.get("valid", [])), key=_demo_order)
     if both:
         raise DatasetError(f"{f.filename} lists {', '.join(both)} in both mask/train and mask/valid: a held-out demo that also "
                            f"trains makes the held-out error meaningless. {how}")
     for m, names in masks.items():
-        twice = sorted({n for n in names if names.count(n) > 1}, key=_demo_order)
+        twice = sorted((n for n, k in Counter(names).items() if k > 1), key=_demo_order)
         if twice:
             raise DatasetError(f"{f.filename}: mask/{m} lists {', '.join(twice)} more than once, so its count of "
                                f"{len(names)} demos is not the {len(set(names))} it holds. {how}")

@@ -1,10 +1,10 @@
 """Issue #23: the windows the evaluation agent builds in closed loop are the windows training read from the file.
 
-A stored demo is replayed through `PolicyAgent` (`stamp_ms.rollout.demo_replay`: its observations fed in order, its
-own actions as the past actions: teacher forcing), with a real checkpoint. Every window the agent hands the policy (clouds, agent_pos, time indices,
-past actions and their mask, the padding at the episode's start) must equal `WindowDataset.read_window` at that
-step, the executed actions must be the policy's actions on the dataset's window with the agent's noise, and the
-streaming agent (STAMP's memory carried across steps) must act as the full-window one.
+A stored demo is replayed through `PolicyAgent` (`stamp_ms.rollout.demo_replay`: its observations fed in order,
+its own actions as the past actions: teacher forcing), with a real checkpoint. Every window the agent hands the
+policy (clouds, agent_pos, time indices, past actions and their mask, the padding at the episode's start) must equal
+`WindowDataset.read_window` at that step, the executed actions must be the policy's actions on the dataset's window
+with the agent's noise, and the streaming agent (STAMP's memory carried across steps) must act as the full-window one.
 """
 
 from __future__ import annotations
