@@ -2,9 +2,9 @@
 
 The agent is given the demo's observations in order and, after every step, the demo's own action as the action it
 executed (teacher forcing). Every window it then builds (history, time indices, past actions, the padding at the
-episode's start) is the window `WindowDataset` reads at that step, so its actions are the policy's actions on the
-training windows, and their error against the demo is the held-out action error, measured the way a rollout acts:
-one chunk every n_act steps, from the agent's own noise.
+episode's start) should be the window `WindowDataset` reads at that step, so its actions should be the policy's
+actions on those windows. Their error against the demo is then the held-out action error at the steps a rollout
+plans on (one chunk every n_act steps, from the agent's own noise), not at every step as training measures it.
 """
 
 from __future__ import annotations
