@@ -33,8 +33,9 @@ test: setup lint
 test-fast: setup
 	$(ON_TCMALLOC) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow" --durations=10 tests
 
-# The whole pipeline on 2 CPU cores in about 10 minutes: collect, train a tiny STAMP (Δt = 0.1 learns in
-# 500 CPU steps where the spec's 0.01 does not), evaluate 20 episodes in 2 worker processes, write the report.
+# The whole pipeline on 2 CPU cores in about 10 minutes: collect, train a tiny STAMP at its defaults (the online
+# teacher at Δt 0.1, no inpainting: docs/results/stamp-diagnosis.md), evaluate 20 episodes in 2 worker processes,
+# write the report.
 # The demo keeps stretches of 16 windows: about half the CPU time per step of the default 4, which learns more per
 # step (docs/stretch-study.md).
 DEMO := runs/demo
@@ -42,7 +43,7 @@ demo: setup
 	$(PY) datagen/collect.py --suite metaworld --task button-press --episodes 10 --workers 2 --out $(DEMO)/button-press.h5
 	$(PY) datagen/inspect_dataset.py $(DEMO)/button-press.h5 --render $(DEMO)/button-press.png
 	$(PY) train/run.py --data $(DEMO)/button-press.h5 --policy stamp --preset tiny --steps 500 --batch-size 64 --stretch 16 \
-	    --lr 2e-3 --warmup-steps 50 --cfm-delta-t 0.1 --eval-every 6 --rollout-episodes 10 --rollout-envs 2 \
+	    --lr 2e-3 --warmup-steps 50 --eval-every 6 --rollout-episodes 10 --rollout-envs 2 \
 	    --final-episodes 0 --out $(DEMO)/stamp $(if $(wildcard $(DEMO)/stamp/latest.pt),--resume)
 	$(PY) train/eval.py --ckpt $(DEMO)/stamp/latest.pt --episodes 20 --num-envs 2 --seed 0 \
 	    --video $(DEMO)/videos --video-episodes 3 --json $(DEMO)/eval.json
@@ -56,7 +57,7 @@ demo-maniskill: setup
 	$(PY) datagen/collect.py --suite maniskill --task PushCube-v1 --episodes 30 --workers 2 --out $(DEMO_MS)/push-cube.h5
 	$(PY) datagen/inspect_dataset.py $(DEMO_MS)/push-cube.h5 --render $(DEMO_MS)/push-cube.png
 	$(PY) train/run.py --data $(DEMO_MS)/push-cube.h5 --policy stamp --preset tiny --steps 1000 --batch-size 64 --stretch 16 \
-	    --lr 2e-3 --warmup-steps 50 --cfm-delta-t 0.1 --eval-every 5 --rollout-episodes 0 \
+	    --lr 2e-3 --warmup-steps 50 --eval-every 5 --rollout-episodes 0 \
 	    --final-episodes 0 --out $(DEMO_MS)/stamp $(if $(wildcard $(DEMO_MS)/stamp/latest.pt),--resume)
 	$(PY) train/eval.py --ckpt $(DEMO_MS)/stamp/latest.pt --episodes 20 --num-envs 2 --seed 0 \
 	    --video $(DEMO_MS)/videos --video-episodes 3 --json $(DEMO_MS)/eval.json

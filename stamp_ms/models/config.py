@@ -70,18 +70,19 @@ class PolicyConfig:
     # consistency flow matching (spec §6)
     generator: str = "cfm"  # "cfm" or "ddim"
     cfm_segments: int = 2  # K
-    cfm_delta_t: float = 1e-2
+    cfm_delta_t: float = 0.1  # the diagnosis study's rule 2 (issue #23; docs/results/stamp-diagnosis.md); the spec's 1e-2 learnt least
     cfm_alpha: float = 1e-5
     cfm_eps: float = 1e-2
     # The teacher theta^- of eq. 15: "eval-ema" the evaluation EMA below (power 0.75, max 0.9999), "ema" an EMA of its
     # own with the constant `teacher_decay`, "stopgrad" the online weights without gradient (Consistency-FM's code),
-    # "online" the online weights with gradient through both branches (FlowPolicy's code).
-    teacher: str = "eval-ema"
+    # "online" the online weights with gradient through both branches (FlowPolicy's code). The default is the
+    # diagnosis study's rule 2 (issue #23): online at Δt 0.1 learnt most; eval-ema at the spec's 1e-2 got 2/120.
+    teacher: str = "online"
     # "ema" only: a target network's decay as consistency models use one (Song et al. 2023 train with mu up to 0.95);
     # Consistency-FM's own code (losses.py) takes its target under no_grad from the online weights: decay 0, "stopgrad"
     teacher_decay: float = 0.95
     cfm_segment_weights: tuple[float, ...] = ()  # lambda^i of eq. 15, one per segment (by the segment of t); (): uniform
-    inpaint_prob: float = 0.25
+    inpaint_prob: float = 0.0  # hybrid inpainting (spec §6); 0 by the diagnosis's rule 4: at 0.25 it lowered success and MSE
     inference_steps: int = 1  # NFE for cfm; DDIM inference steps for dp3
     # DDIM (dp3)
     ddim_train_steps: int = 100

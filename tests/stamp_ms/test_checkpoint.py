@@ -196,10 +196,11 @@ def test_a_format2_checkpoint_migrates_exactly(tmp_path, policy):
     from stamp_ms.checkpoint import policy_from_checkpoint
     from stamp_ms.models import make_config, make_policy
 
-    cfg = make_config(policy, "tiny", num_points=32)
+    # format 2's stamp and dp3 trained with the evaluation EMA as teacher (its "ema"), flowpolicy online
+    cfg = make_config(policy, "tiny", num_points=32, **({} if policy == "flowpolicy" else {"teacher": "eval-ema"}))
     weights = make_policy(cfg).state_dict()
     torch.save({"format": 2, "policy_config": older_config(cfg), "model": weights, "ema": {"model": weights, "step": 3},
                 "dataset": {"config": {}}, "state": {"step": 3}}, tmp_path / "v2.pt")
     migrated, ck = policy_from_checkpoint(tmp_path / "v2.pt")
-    assert ck["format"] == 3 and migrated.cfg == cfg  # teacher eval-ema (stamp, dp3) or online (flowpolicy); its condition
+    assert ck["format"] == 3 and migrated.cfg == cfg  # its teacher and its condition
     assert all(torch.equal(migrated.state_dict()[k], v) for k, v in weights.items())

@@ -52,7 +52,7 @@ def test_options_build_each_policys_own_preset():
     assert (fp.teacher, fp.inpaint_prob, fp.n_action_steps, fp.horizon_past) == ("online", 0.0, 3, 1)
     stamp = policy_config(parse("--teacher", "stopgrad", "--time-index", "window", "--n-act", "4"))
     assert (stamp.teacher, stamp.time_index, stamp.n_action_steps) == ("stopgrad", "window", 4)
-    assert policy_config(parse()).teacher == "eval-ema"
+    assert (policy_config(parse()).teacher, policy_config(parse()).cfm_delta_t) == ("online", 0.1)  # issue #23
     for policy in ("stamp", "flowpolicy", "dp3"):  # no option given: the preset itself, so a default changes in one place
         assert policy_config(parse("--policy", policy, "--preset", "tiny")) == make_config(policy, "tiny"), policy
     for extra in (("--teacher", "ema"), ("--time-index", "window")):

@@ -101,7 +101,9 @@ def test_presets_are_each_policys_own_protocol():
     """Spec §7 / DP3's dp3.yaml and metaworld_*.yaml / FlowPolicy's flowpolicy.py (docs/baselines.md)."""
     stamp, fp, dp3 = (make_config(p) for p in ("stamp", "flowpolicy", "dp3"))
     assert (stamp.action_horizon, stamp.horizon_past, stamp.n_action_steps, stamp.num_points) == (4, 0, 3, 1024)
-    assert (stamp.teacher, stamp.inpaint_prob, stamp.fuse_frame, stamp.time_index) == ("eval-ema", 0.25, True, "absolute")
+    # teacher, Δt and inpainting: the diagnosis study's rules (issue #23, docs/results/stamp-diagnosis.md)
+    assert (stamp.teacher, stamp.cfm_delta_t, stamp.inpaint_prob, stamp.fuse_frame, stamp.time_index) == ("online", 0.1, 0.0, True, "absolute")
+    assert (fp.cfm_delta_t, fp.cfm_segments) == (0.01, 2)  # FlowPolicy's own delta, whatever STAMP's default
     assert (stamp.condition, stamp.cfm_segment_weights) == ("memory", ())
     for base in (fp, dp3):  # horizon 4 = a_{t-1} .. a_{t+2}, n_obs_steps 2, executes action_pred[:, 1:4]
         assert (base.obs_horizon, base.action_horizon, base.horizon_past, base.n_action_steps) == (2, 4, 1, 3)
@@ -179,6 +181,30 @@ def test_segment_weights_scale_each_samples_consistency_term_by_its_segment():
     first = loss_of(cfg, slice(0, 2))  # the first segment's two samples alone
     assert weighted["loss_consistency"] == pytest.approx(3.0 * first["loss_consistency"] / 2, rel=1e-5)
     assert weighted["loss_velocity"] == uniform["loss_velocity"]  # eq. 15 weights the consistency term only
+
+
+def test_inpainting_reveals_a_prefix_and_the_loss_ignores_it():
+    """Spec §6: with inpaint_prob 1 every sample reveals a prefix of 1..H-1 steps, set to the data in x_t and x_r,
+    and the consistency loss is taken over the hidden steps only (off by default since issue #23: the golden
+    numbers no longer cover it)."""
+    from stamp_ms.models.consistency_fm import cfm_loss
+
+    cfg = tiny("stamp", inpaint_prob=1.0, teacher="stopgrad")
+    H = cfg.action_horizon
+    noise = FlowNoise.sample(cfg, 64, torch.Generator().manual_seed(0))
+    length = noise.reveal.sum(1)
+    assert bool((length >= 1).all() and (length <= H - 1).all()) and len(set(length.tolist())) == H - 1
+    assert torch.equal(noise.reveal, torch.arange(H)[None, :] < length[:, None])  # a prefix
+    assert not FlowNoise.sample(tiny("stamp"), 64, torch.Generator().manual_seed(0)).reveal.any()  # default: none
+    a1 = torch.rand(64, H, cfg.action_dim)
+    seen = []
+    def student(x, t):  # records x_t; its velocity is wrong only on the revealed steps
+        seen.append(x)
+        return torch.where(noise.reveal[..., None], torch.full_like(x, 50.0), torch.zeros_like(x))
+    loss, logs = cfm_loss(cfg, a1, noise, student, lambda x, t: torch.zeros_like(x))
+    assert torch.equal(seen[0][noise.reveal], a1[noise.reveal])  # revealed steps of x_t are the data
+    clean, _ = cfm_loss(cfg, a1, noise, lambda x, t: torch.zeros_like(x), lambda x, t: torch.zeros_like(x))
+    assert loss.item() == pytest.approx(clean.item(), rel=1e-6)  # what the student does on them is not in the loss
 
 
 def test_window_relative_time_index_ignores_where_the_window_sits():
