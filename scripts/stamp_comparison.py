@@ -94,7 +94,7 @@ def tables(runs: Runs, cfg: StudyConfig, commit: str) -> str:
         lines += ["", f"### {row[0].upper()}{row[1:]}" + ("" if row == OWN else " (reported beside; it decides nothing)"), "",
                   f"| policy (variant) | success, {len(tasks)} tasks | {head} | held-out MSE | runs |",
                   "| --- | --- | " + "--- | " * len(tasks) + "--- | --- |"]
-        mse_lines = [f"| policy (variant) | {head} |", "| --- | " + "--- | " * len(tasks)]
+        mse_lines = [f"| policy (variant) | {head} |", ("| --- | " + "--- | " * len(tasks)).rstrip()]
         for policy, v in names.items():
             rs = runs.get(v, [])
             per_task = [[r for r in rs if r.task == t] for t in tasks]

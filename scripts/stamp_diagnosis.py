@@ -140,7 +140,7 @@ def tables(runs: Runs, cfg: StudyConfig, commit: str) -> str:
         lines += ["", f"### {title}", "", "| variant | setting | held-out MSE | success | per task | runs |", "| --- | --- | --- | --- | --- | --- |"]
         for v in grid:
             mse, succ, n = cell(runs.get(v, []))
-            lines.append(f"| {v}{' (today)' if v == today else ''} | {label(v)} | {mse} | {succ} | {per_task(runs.get(v, []), tasks)} | {n} |")
+            lines.append(f"| {v}{' (the default when the study ran)' if v == today else ''} | {label(v)} | {mse} | {succ} | {per_task(runs.get(v, []), tasks)} | {n} |")
         chosen = VOID if void else f"{choice if choice == 'pending' else label(choice)} ({why})"
         lines += ["", f"**Rule's choice:** {chosen}"]
     inpaint = verdicts.get("r11-inpaint", "pending")

@@ -73,6 +73,7 @@ def study(args: argparse.Namespace) -> list[dict]:
                     run(["train/run.py", "--data", str(data), "--policy", "stamp", "--preset", "tiny", "--steps", str(args.steps),
                          "--batch-size", str(args.batch_size), "--stretch", str(stretch), "--seed", str(seed),
                          "--lr", "2e-3", "--warmup-steps", str(args.steps // 10), "--cfm-delta-t", "0.1",
+                         "--teacher", "eval-ema", "--inpaint-prob", "0.25",  # STAMP's defaults when the study ran (issue #23)
                          "--eval-every", "0", "--rollout-episodes", str(args.eval_episodes), "--rollout-envs", "2",
                          "--final-episodes", "0", "--video-episodes", "0", "--out", str(run_dir)], args.out / f"{task}_{run_dir.name}.log")
                     write_text_atomic(run_dir / "wall_s.txt", f"{time.perf_counter() - t0:.1f}\n")

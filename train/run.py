@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
                    f"no time embedding, as the baselines (default {STAMP_TIME_INDEX})")
     a.add_argument("--teacher", choices=CHOICES["teacher"], help=f"stamp: consistency-FM teacher θ⁻ (default {_STAMP.teacher}; "
                    "eval-ema: the evaluation EMA; ema: an EMA of its own with --teacher-decay; stopgrad: the online weights "
-                   "without gradient, as Consistency-FM; online: with gradient, as FlowPolicy trains, flowpolicy's default)")
+                   "without gradient, as Consistency-FM; online: with gradient, as FlowPolicy trains)")
     a.add_argument("--teacher-decay", type=fraction, help=f"stamp, --teacher ema: the teacher EMA's constant decay "
                    f"(default {_STAMP.teacher_decay})")
     a.add_argument("--inpaint-prob", type=probability, help=f"stamp: probability that a training sample reveals a prefix "
@@ -117,9 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "fuse_frame=false; applied last, on any policy (the diagnosis study's ladder uses it)")
     a.add_argument("--cfm-delta-t", type=Real(0.0, 0.5, low_open=True, high_open=True), help=f"consistency-FM time step Δt (default: stamp {_STAMP.cfm_delta_t:g}, "
                    f"flowpolicy {make_config('flowpolicy').cfm_delta_t:g} as its repository)")
-    a.add_argument("--inference-steps", type=positive_int, help="NFE for flow policies (default 1), DDIM steps for dp3 (default 10)")
-    a.add_argument("--n-act", type=positive_int, help="actions executed per policy call, from a_t on (default 3 for every policy, "
-                   "as DP3 and FlowPolicy on MetaWorld)")
+    a.add_argument("--inference-steps", type=positive_int, help=f"NFE for flow policies (default {_STAMP.inference_steps}), "
+                   f"DDIM steps for dp3 (default {make_config('dp3').inference_steps})")
+    a.add_argument("--n-act", type=positive_int, help=f"actions executed per policy call, from a_t on (default "
+                   f"{_STAMP.n_action_steps} for every policy, as DP3 and FlowPolicy on MetaWorld)")
     o = p.add_argument_group("optimisation (DP3 / FlowPolicy: fp32, no clipping)")
     o.add_argument("--grad-clip", type=positive_float, help="clip the gradient norm to this (default: no clipping)")
     o.add_argument("--bf16", action="store_true", help="bf16 autocast (the consistency loss is still formed in fp32)")

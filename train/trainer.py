@@ -1,4 +1,4 @@
-"""The training loop: AdamW + cosine warm-up, EMA teacher, frame-shared batches, checkpoints, logs, DDP.
+"""The training loop: AdamW + cosine warm-up, the consistency teacher (online by default, or an EMA), frame-shared batches, checkpoints, logs, DDP.
 
 A run is a pure function of its seed: the batch order comes from (seed, epoch)
 and the noise of each global batch from (seed, step), drawn in full on every
@@ -35,6 +35,7 @@ from stamp_ms.data.stretch_batches import EpochBatches, StretchDataset, collate_
 from stamp_ms.errors import StampError
 from stamp_ms.learning_curve import plot_learning_curve
 from stamp_ms.models import EMA, Policy, PolicyConfig, make_policy
+from stamp_ms.models.config import STAMP_DEFAULTS_BEFORE_ISSUE23
 from stamp_ms.models.consistency_fm import FlowNoise
 from train.stop_request import StopRequest, ignore_ctrl_c
 
@@ -96,6 +97,16 @@ def init_distributed(device: str) -> tuple[int, int]:
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
     return _dist_info()
+
+
+def old_stamp_defaults_hint(stored: dict[str, Any], cfg: PolicyConfig) -> str:
+    """The options that resume a STAMP run begun at its defaults before issue #23, as a hint ('' if it is not one)."""
+    now, old = cfg.to_dict(), STAMP_DEFAULTS_BEFORE_ISSUE23
+    differs = {k for k in set(stored) | set(now) if stored.get(k) != now.get(k)}
+    if cfg.policy != "stamp" or not differs or not differs <= set(old) or any(stored[k] != old[k][0] for k in differs):
+        return ""
+    options = " ".join(f"{old[k][1]} {stored[k]}" for k in sorted(differs))
+    return f" (a STAMP run from before its defaults changed in issue #23 needs {options})"
 
 
 def held_out_action_error(policy: Policy, data: str, cfg: PolicyConfig, max_windows: int = 512, seed: int = 0) -> dict[str, float]:
@@ -244,7 +255,8 @@ class Trainer:
         diffs = config_differences(ck["policy_config"], self.pcfg.to_dict())
         if diffs:
             raise StampError(f"{path} was trained with another policy config:\n  " + "\n  ".join(diffs)
-                             + "\nResume with the same options, or choose another --out.")
+                             + "\nResume with the existing values" + old_stamp_defaults_hint(ck["policy_config"], self.pcfg)
+                             + ", or choose another --out.")
         run_shaping = lambda tcfg: json.loads(json.dumps({k: tcfg.get(k) for k in RESUME_FIELDS}))  # tuples as lists
         diffs = config_differences(run_shaping(ck["train_config"]), run_shaping(self.tcfg.to_dict()))
         if diffs:

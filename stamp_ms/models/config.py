@@ -1,6 +1,7 @@
 """Policy configuration: one dataclass for stamp, flowpolicy and dp3, with presets.
 
-Defaults are stamp-spec.md's; each baseline's differing defaults are its preset
+Defaults are stamp-spec.md's, except STAMP's teacher, Δt and inpainting, which the diagnosis study chose (issue #23,
+docs/results/stamp-diagnosis.md); each baseline's differing defaults are its preset
 in `POLICY_PRESETS`, taken from its own repository (spec §7; docs/baselines.md
 lists them beside the reference values). `make_config(policy, preset, **overrides)`
 is the only way the rest of the project builds one, and `validate()` fails early
@@ -180,8 +181,16 @@ POLICY_PRESETS: dict[str, dict[str, Any]] = {
     # compute_loss: both branches are the online model, with grad; Δt as its repository's `delta`, named here so that a
     # change of STAMP's default (the diagnosis study, issue #23) leaves FlowPolicy as its repository trains it
     "flowpolicy": {**_BASELINE, "teacher": "online", "cfm_delta_t": 1e-2},
-    "dp3": {**_BASELINE, "generator": "ddim", "inference_steps": 10},
+    # DDIM reads no consistency-FM field; the two STAMP's defaults moved are pinned at their old values so that a DP3
+    # config, and with it the resume of a DP3 run from before issue #23's change, stays as it was
+    "dp3": {**_BASELINE, "generator": "ddim", "inference_steps": 10, "teacher": "eval-ema", "cfm_delta_t": 1e-2},
 }
+
+
+# STAMP's defaults before the diagnosis study chose today's (issue #23), each with its train/run.py option: a run
+# begun at them resumes with these named (Trainer.load says so).
+STAMP_DEFAULTS_BEFORE_ISSUE23: dict[str, tuple[Any, str]] = {"teacher": ("eval-ema", "--teacher"), "cfm_delta_t": (1e-2, "--cfm-delta-t"),
+                                                              "inpaint_prob": (0.25, "--inpaint-prob")}
 
 
 def make_config(policy: str = "stamp", preset: str = "paper", **overrides: Any) -> PolicyConfig:

@@ -135,11 +135,14 @@ def older_config(cfg) -> dict:
             "teacher": "ema" if cfg.teacher == "eval-ema" else cfg.teacher}
 
 
+SPEC_STAMP = {"teacher": "eval-ema", "cfm_delta_t": 0.01, "inpaint_prob": 0.25}  # STAMP's defaults before issue #23
+
+
 def format1_checkpoint(path, policy: str):
     """A checkpoint as format 1 wrote it: no point normaliser, no horizon_past / fuse_frame / time_index fields."""
     from stamp_ms.models import make_config, make_policy
 
-    cfg = make_config(policy, "tiny", num_points=32, **({"n_action_steps": 4} if policy == "stamp" else {}))
+    cfg = make_config(policy, "tiny", num_points=32, **({"n_action_steps": 4, **SPEC_STAMP} if policy == "stamp" else {}))
     weights = {k: v for k, v in make_policy(cfg).state_dict().items() if not k.startswith("point_norm.")}
     config = {**older_config(cfg), "teacher": "ema"}
     config = {k: v for k, v in config.items() if k not in ("horizon_past", "fuse_frame", "time_index")}
@@ -155,6 +158,7 @@ def test_a_format1_stamp_checkpoint_migrates_exactly(tmp_path):
     policy, ck = policy_from_checkpoint(tmp_path / "old.pt")
     assert ck["format"] == CKPT_FORMAT == 3 and ck["policy_config"]["time_index"] == "absolute"
     assert (ck["policy_config"]["teacher"], ck["policy_config"]["condition"]) == ("eval-ema", "memory")
+    assert (policy.cfg.cfm_delta_t, policy.cfg.inpaint_prob) == (0.01, 0.25)  # its own, not today's defaults
     assert policy.cfg.n_action_steps == 4 and policy.cfg.horizon_past == 0
     assert all(torch.equal(policy.state_dict()[k], v) for k, v in weights.items())
     x = torch.randn(5, 32, 3) * 3
@@ -197,7 +201,7 @@ def test_a_format2_checkpoint_migrates_exactly(tmp_path, policy):
     from stamp_ms.models import make_config, make_policy
 
     # format 2's stamp and dp3 trained with the evaluation EMA as teacher (its "ema"), flowpolicy online
-    cfg = make_config(policy, "tiny", num_points=32, **({} if policy == "flowpolicy" else {"teacher": "eval-ema"}))
+    cfg = make_config(policy, "tiny", num_points=32, **{"stamp": SPEC_STAMP, "dp3": {"teacher": "eval-ema"}}.get(policy, {}))
     weights = make_policy(cfg).state_dict()
     torch.save({"format": 2, "policy_config": older_config(cfg), "model": weights, "ema": {"model": weights, "step": 3},
                 "dataset": {"config": {}}, "state": {"step": 3}}, tmp_path / "v2.pt")

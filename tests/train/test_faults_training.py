@@ -9,6 +9,7 @@ import json
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -135,6 +136,24 @@ def test_resume_with_other_training_options_is_refused(small_dataset, tmp_path):
             make_trainer(small_dataset, out, steps=6, **change).load(out / "latest.pt")
         assert ("--stretch 16" in str(e.value)) == ("stretch" in change)  # the old default's hint only where it applies
     make_trainer(small_dataset, out, steps=6, save_every=5).load(out / "latest.pt")  # more steps, other save points
+
+
+def test_a_stamp_run_from_before_the_new_defaults_is_told_how_to_resume(small_dataset, tmp_path):
+    """Issue #23 changed STAMP's teacher, Δt and inpainting: a run begun at the old defaults (make demo's, which named
+    Δt 0.1) is refused with the options that continue it, and continues with them; another difference gets no hint."""
+    out = tmp_path / "run"
+    old = {"teacher": "eval-ema", "inpaint_prob": 0.25, "cfm_delta_t": 0.1}
+    tcfg = TrainConfig(data=str(small_dataset), out=str(out), steps=3, batch_size=32, stretch=16, lr=1e-3, warmup_steps=2,
+                       save_every=10**9, eval_every=0, log_every=1)
+    Trainer(tcfg, make_config("stamp", "tiny", **old), eval_hook=lambda p, e: {}).train(progress=False)
+    again = lambda **kw: Trainer(replace(tcfg, steps=6), make_config("stamp", "tiny", cfm_delta_t=0.1, **kw),
+                                 eval_hook=lambda p, e: {}).load(out / "latest.pt")
+    with pytest.raises(StampError, match=re.escape("needs --inpaint-prob 0.25 --teacher eval-ema), or choose another --out")):
+        again()
+    with pytest.raises(StampError, match="another policy config") as e:
+        again(inpaint_prob=0.25, teacher="eval-ema", time_index="window")
+    assert "issue #23" not in str(e.value)
+    again(inpaint_prob=0.25, teacher="eval-ema")
 
 
 def test_a_resume_with_fewer_steps_than_trained_is_refused(small_dataset, tmp_path):

@@ -68,6 +68,9 @@ def test_shipped_studies_plan_with_the_programs_own_parsers(name):
                 assert s.argv[s.argv.index("--teacher") + 1] == "eval-ema"
     if name == "paper":  # the paper's protocol: 34 MetaWorld + 3 Adroit tasks, 3 policies, seeds 0-2
         assert [len(g.tasks) for g in cfg.groups] == [21, 4, 4, 5, 3] and cfg.num_runs == 333
+        for s in (s for s in stages if s.kind == "train" and "--policy stamp" in " ".join(s.argv)):  # not left to defaults
+            named = {a: s.argv[i + 1] for i, a in enumerate(s.argv[:-1])}
+            assert (named["--teacher"], named["--cfm-delta-t"], named["--inpaint-prob"], named["--stretch"]) == ("online", "0.1", "0.0", "4")
 
 
 def test_variants_add_their_own_train_options_and_run_under_their_names(tmp_path):

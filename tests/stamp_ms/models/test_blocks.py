@@ -184,27 +184,38 @@ def test_segment_weights_scale_each_samples_consistency_term_by_its_segment():
 
 
 def test_inpainting_reveals_a_prefix_and_the_loss_ignores_it():
-    """Spec §6: with inpaint_prob 1 every sample reveals a prefix of 1..H-1 steps, set to the data in x_t and x_r,
-    and the consistency loss is taken over the hidden steps only (off by default since issue #23: the golden
-    numbers no longer cover it)."""
-    from stamp_ms.models.consistency_fm import cfm_loss
+    """Spec §6: with probability p a sample reveals a prefix of 1..H-1 steps, set to the data in x_t and x_r, and
+    the loss is the mean over the hidden steps only (off by default since issue #23; golden "stamp-spec" covers it
+    through the Trainer)."""
+    from stamp_ms.models.consistency_fm import cfm_loss, segment_end
 
+    H = tiny("stamp").action_horizon
+    share = FlowNoise.sample(tiny("stamp", inpaint_prob=0.25), 4000, torch.Generator().manual_seed(0)).reveal.any(1)
+    assert abs(share.float().mean().item() - 0.25) < 0.03
+    assert not FlowNoise.sample(tiny("stamp"), 64, torch.Generator().manual_seed(0)).reveal.any()  # the default: none
     cfg = tiny("stamp", inpaint_prob=1.0, teacher="stopgrad")
-    H = cfg.action_horizon
     noise = FlowNoise.sample(cfg, 64, torch.Generator().manual_seed(0))
     length = noise.reveal.sum(1)
     assert bool((length >= 1).all() and (length <= H - 1).all()) and len(set(length.tolist())) == H - 1
     assert torch.equal(noise.reveal, torch.arange(H)[None, :] < length[:, None])  # a prefix
-    assert not FlowNoise.sample(tiny("stamp"), 64, torch.Generator().manual_seed(0)).reveal.any()  # default: none
     a1 = torch.rand(64, H, cfg.action_dim)
-    seen = []
-    def student(x, t):  # records x_t; its velocity is wrong only on the revealed steps
-        seen.append(x)
+    seen = {}
+    def student(x, t):  # its velocity is 0 on the hidden steps and wrong on the revealed ones
+        seen["x_t"] = x
         return torch.where(noise.reveal[..., None], torch.full_like(x, 50.0), torch.zeros_like(x))
-    loss, logs = cfm_loss(cfg, a1, noise, student, lambda x, t: torch.zeros_like(x))
-    assert torch.equal(seen[0][noise.reveal], a1[noise.reveal])  # revealed steps of x_t are the data
-    clean, _ = cfm_loss(cfg, a1, noise, lambda x, t: torch.zeros_like(x), lambda x, t: torch.zeros_like(x))
-    assert loss.item() == pytest.approx(clean.item(), rel=1e-6)  # what the student does on them is not in the loss
+    def teacher(x, r):
+        seen["x_r"] = x
+        return torch.zeros_like(x)
+    loss, _ = cfm_loss(cfg, a1, noise, student, teacher)
+    for x in ("x_t", "x_r"):
+        assert torch.equal(seen[x][noise.reveal], a1[noise.reveal]), x  # the revealed steps are the data
+    # both velocities 0 on the hidden steps: f_t = x_t, f_r = x_r (or the true point at the segment end)
+    t = cfg.cfm_eps + (1 - cfg.cfm_eps) * noise.u
+    r, s_end = (t + cfg.cfm_delta_t).clamp(max=1.0), segment_end(t, cfg.cfm_segments)
+    f_r = torch.where((r >= s_end)[:, None, None], s_end[:, None, None] * a1 + (1 - s_end[:, None, None]) * noise.a0, seen["x_r"])
+    hidden = ~noise.reveal
+    expected = torch.stack([((seen["x_t"][b] - f_r[b])[hidden[b]] ** 2).mean() for b in range(64)]).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
 
 
 def test_window_relative_time_index_ignores_where_the_window_sits():

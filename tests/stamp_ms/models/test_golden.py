@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.stamp_ms.models.golden import ARTIFACT, golden_numbers
+from tests.stamp_ms.models.golden import ARTIFACT, GOLDEN_CONFIGS, golden_numbers
 
 REGEN = "if the change is intended, regenerate with `.venv/bin/python scripts/regen_golden.py` and commit " + str(ARTIFACT.name)
 
@@ -15,11 +15,11 @@ def workdir(tmp_path_factory):
     return tmp_path_factory.mktemp("golden")
 
 
-@pytest.mark.parametrize("policy", ["stamp", "flowpolicy", "dp3"])
-def test_numerics_match_the_frozen_ones(policy, workdir):
-    want = json.loads(ARTIFACT.read_text())[policy]
-    got = golden_numbers(policy, workdir)
+@pytest.mark.parametrize("name", list(GOLDEN_CONFIGS))
+def test_numerics_match_the_frozen_ones(name, workdir):
+    want = json.loads(ARTIFACT.read_text())[name]
+    got = golden_numbers(name, workdir)
     np.testing.assert_allclose(got["losses"], want["losses"], rtol=1e-4, atol=1e-7,
-                               err_msg=f"tiny {policy}'s first training losses changed; {REGEN}")
+                               err_msg=f"tiny {name}'s first training losses changed; {REGEN}")
     np.testing.assert_allclose(got["actions"], want["actions"], rtol=1e-4, atol=1e-4,
-                               err_msg=f"tiny {policy}'s predicted actions changed; {REGEN}")
+                               err_msg=f"tiny {name}'s predicted actions changed; {REGEN}")
