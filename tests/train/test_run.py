@@ -71,7 +71,8 @@ def test_options_build_each_policys_own_preset():
     for line in lines:
         line = re.sub(r"\$\(DEMO(_MS)?\)/[\w-]+\.h5", __file__, line).replace("$(DEMO_MS)", "runs/demo-maniskill")
         demo = build_parser().parse_args(line.replace("$(DEMO)", "runs/demo").split() + ["--resume"])
-        assert demo.cfm_delta_t == 0.1 and demo.lr == 2e-3 and demo.stretch == 16
+        assert demo.lr == 2e-3 and demo.stretch == 16
+        assert policy_config(demo) == make_config("stamp", "tiny")  # STAMP at its defaults (online, Δt 0.1: issue #23)
     assert parse().stretch == TrainConfig.stretch == 4  # docs/stretch-study.md
 
 
